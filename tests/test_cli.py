@@ -1,0 +1,35 @@
+"""The two package entry points list their commands and reject unknown ones."""
+
+import subprocess
+import sys
+
+import pytest
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+  return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
+                        timeout=300)
+
+
+@pytest.mark.parametrize("package, command", [("tfds_cloudgripper", "subsets"),
+                                              ("vot_jax", "demo")])
+def test_help_lists_commands(package, command):
+  result = _run(package, "--help")
+  assert result.returncode == 0, result.stderr
+  assert f"python -m {package} COMMAND" in result.stdout
+  assert command in result.stdout
+
+
+@pytest.mark.parametrize("package", ["tfds_cloudgripper", "vot_jax"])
+def test_unknown_command_fails_with_usage(package):
+  result = _run(package, "no-such-command")
+  assert result.returncode == 2
+  assert "unknown command 'no-such-command'" in result.stderr
+
+
+def test_subsets_command_prints_the_table():
+  result = _run("tfds_cloudgripper", "subsets")
+  assert result.returncode == 0, result.stderr
+  rows = result.stdout.strip().splitlines()[1:]
+  assert len(rows) == 18
+  assert rows[-1].split()[0] == "ball_green_single"

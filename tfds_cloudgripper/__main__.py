@@ -1,0 +1,14 @@
+"""`python -m tfds_cloudgripper COMMAND ...`: the data-side commands."""
+
+from __future__ import annotations
+
+import sys
+
+from tfds_cloudgripper.cli import dispatch
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "subsets": ("tfds_cloudgripper.subsets", "list the 18 sub-datasets and their attributes"),
+}
+
+if __name__ == "__main__":
+  sys.exit(dispatch("python -m tfds_cloudgripper", COMMANDS))
