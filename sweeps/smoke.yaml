@@ -1,0 +1,68 @@
+# The paper's tables and curves at toy scale, on simulated recordings with the
+# tiny preset: every cell of Table I, Table II and Fig. 5 for VOT-MaxViT.
+# `make demo` runs it (about N minutes on 2 cores); the report lands in
+# runs/smoke/report.md.
+name: smoke
+data:
+  builder: cloudgripper_push
+  data_dir: ../runs/data
+  simulate:
+    subsets: all
+    train: 24
+    test: 8
+    seed: 0
+    top_size: [128, 72]
+    bottom_size: [160, 120]
+    workers: 2
+models:
+  preset: tiny
+  variants:
+    maxvit: {lr: 1.0e-3}
+training:
+  epochs: 3
+  batch_size: 4
+  precision: float32
+  seed: 0
+  checkpoint_every: 50
+experiments:
+  train:
+    - name: scratch
+      subsets: all
+    - name: finetune
+      from: scratch
+      epochs: 2
+      subsets:
+        ball_single: ball_quintuple
+        cube_single: cube_quintuple
+        foam_single: foam_quintuple
+        icosahedron_single: icosahedron_quintuple
+      sizes:
+        default: [4, 8, 16]
+  eval:
+    - train: scratch
+      self: true
+      pairs:
+        - [ball_single, ball_double]
+        - [ball_single, ball_triple]
+        - [ball_single, ball_quintuple]
+        - [cube_single, cube_double]
+        - [cube_single, cube_triple]
+        - [cube_single, cube_quintuple]
+        - [foam_single, foam_double]
+        - [foam_single, foam_triple]
+        - [foam_single, foam_quintuple]
+        - [icosahedron_single, icosahedron_double]
+        - [icosahedron_single, icosahedron_triple]
+        - [icosahedron_single, icosahedron_quintuple]
+        - [icosahedron_single, icosahedron_quintuple_static]
+        - [foam_single, ball_single]
+        - [ball_single, foam_single]
+        - [cube_single, icosahedron_single]
+        - [icosahedron_single, cube_single]
+        - [ball_single, ball_green_single]
+        - [ball_green_single, ball_single]
+        - [icosahedron_quintuple, icosahedron_quintuple_static]
+        - [icosahedron_quintuple_static, icosahedron_quintuple]
+    - train: finetune
+      self: true
+reports: [table1, table2, fig5]
