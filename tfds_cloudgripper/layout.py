@@ -191,7 +191,9 @@ def _recordings_in(root: Path, folder: Path, robot: Path) -> list[Recording]:
     videos = base / "Video"
     if not videos.is_dir():
       continue
-    for top in sorted(videos.glob("*.mp4"), key=_index_key):
+    # Hidden files are partial writes (the simulator's, editors'), not recordings.
+    tops = [p for p in videos.glob("*.mp4") if not p.name.startswith(".")]
+    for top in sorted(tops, key=_index_key):
       recordings.append(Recording(
           id=top.relative_to(root).as_posix(),
           split=split,

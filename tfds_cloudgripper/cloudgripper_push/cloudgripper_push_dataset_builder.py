@@ -1,0 +1,274 @@
+"""cloudgripper_push: CloudGripper-Push-1K's 18 sub-datasets as TFDS configs.
+
+Reads raw recordings (the release, or tfds_cloudgripper.simulate's output) from
+the manual directory and writes one example per recording. Records are written
+shard by shard in the raw tree's order (tfds.core.ShardBasedBuilder): tfds's
+shuffling writer keeps up to 1 GB of serialized examples of a split in memory
+before it spills to disk (tensorflow_datasets/core/shuffle.py,
+MAX_MEM_BUFFER_SIZE), so peak memory would grow with the number of recordings;
+writing shard by shard keeps at most one shard's examples in memory. Readers
+shuffle: tfds.data_source + grain by global index, tfds.load with
+shuffle_files=True and a shuffle buffer.
+
+This module must not use `os` or `open` (DatasetBuilderTestCase forbids them
+here); file access goes through epath and the helper modules.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+import json
+import multiprocessing
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import tensorflow_datasets as tfds
+from absl import logging
+from etils import epath
+
+from tfds_cloudgripper import layout
+from tfds_cloudgripper.cloudgripper_push import decode
+from tfds_cloudgripper.cloudgripper_push.features import frames_feature
+from tfds_cloudgripper.labels import GRID_HW
+from tfds_cloudgripper.subsets import SUBSET_NAMES, get_subset
+
+SPLITS = ("train", "test")
+SKIPPED_FILE = "skipped.json"
+
+_MANUAL_DOWNLOAD_INSTRUCTIONS = """\
+CloudGripper-Push-1K (1.4 TB, 460,000 recordings) is released by its authors at
+https://cloudgripper.org. Download the object folders of the sub-datasets you
+want (e.g. `Ball/Single/` for ball_single) and place them so that the manual
+directory holds `<Object>/<Background>/<session>/robotCR<NN>/{Video,Bottom_Video,Position,Test}`:
+
+    <manual_dir>/Ball/Single/20230817_2/robotCR19/Video/video_0.mp4
+
+then point the builder at it:
+
+    python -m tfds_cloudgripper.build --subset ball_single --manual-dir <manual_dir> --data-dir <data_dir>
+
+or, in Python,
+`tfds.builder("cloudgripper_push/ball_single", data_dir=...).download_and_prepare(
+download_config=tfds.download.DownloadConfig(manual_dir=<manual_dir>))`.
+The default manual directory is `<data_dir>/downloads/manual/`.
+
+Folder names are matched case-insensitively with known aliases (Quadruple =
+Quintuple, Quadruple_static = Quintuple_Static, Ball_Green = Green_Ball, ...).
+If your copy spells them differently, map subsets to folders with a YAML file,
+e.g. `ball_quintuple: [Ball/MyFiveBalls]`, passed as
+`CloudgripperPushConfig(folder_map=...)` or in $CLOUDGRIPPER_FOLDER_MAP.
+
+Without the real data, `python -m tfds_cloudgripper.simulate --out <manual_dir> ...`
+writes simulated recordings in the same layout.
+"""
+
+
+class BuildError(RuntimeError):
+  """The build would lose too much data or produce an empty split."""
+
+
+@dataclasses.dataclass(eq=False, kw_only=True)
+class CloudgripperPushConfig(tfds.core.BuilderConfig):
+  """One sub-dataset at given settings.
+
+  Attributes:
+    subset: one of the 18 subset names; defaults to `name`.
+    image_size: side S of the square top-video frames, (T, S, S, 3).
+    frame_stride: keep top and bottom frames 0, stride, 2*stride, ... of 50.
+    bottom_preview_size: (height, width) of the bottom-video preview frames.
+    jpeg_quality: JPEG quality of the stored frames, 1..100.
+    label_source: "position" (the Position file; recordings without one are
+      skipped), "tracker" (the colour tracker on the bottom video) or "auto"
+      (the Position file where there is one, the tracker elsewhere).
+    folder_map: YAML file mapping subsets to raw folders (see layout.py); None
+      reads $CLOUDGRIPPER_FOLDER_MAP, else the default aliases.
+    max_skipped_fraction: fail the build if more than this fraction of the
+      recordings had to be skipped.
+    recordings_per_shard: recordings per record file; one shard's examples
+      are held in memory while it is written.
+  """
+
+  subset: str = ""
+  image_size: int = 224
+  frame_stride: int = 2
+  bottom_preview_size: tuple[int, int] = (120, 160)
+  jpeg_quality: int = 95
+  label_source: str = "position"
+  folder_map: str | None = None
+  max_skipped_fraction: float = 0.05
+  recordings_per_shard: int = 64
+
+  def __post_init__(self):
+    self.subset = self.subset or self.name
+    subset = get_subset(self.subset)
+    self.bottom_preview_size = tuple(self.bottom_preview_size)
+    checks = {
+        "image_size must be a positive int": self.image_size >= 1,
+        "frame_stride must be in 1..50": 1 <= self.frame_stride <= decode.FRAMES,
+        "bottom_preview_size must be (height, width), both positive":
+            len(self.bottom_preview_size) == 2 and min(self.bottom_preview_size) >= 1,
+        "jpeg_quality must be in 1..100": 1 <= self.jpeg_quality <= 100,
+        f"label_source must be one of {decode.LABEL_SOURCES}":
+            self.label_source in decode.LABEL_SOURCES,
+        "max_skipped_fraction must be in [0, 1]": 0.0 <= self.max_skipped_fraction <= 1.0,
+        "recordings_per_shard must be >= 1": self.recordings_per_shard >= 1,
+    }
+    for message, ok in checks.items():
+      if not ok:
+        raise ValueError(f"CloudgripperPushConfig {self.name!r}: {message}")
+    if self.description is None:
+      self.description = (
+          f"{subset.object} ({subset.color}) target, background {subset.background} "
+          f"({subset.background_count} x {subset.background_kind}); "
+          f"{self.image_size}x{self.image_size} frames, stride {self.frame_stride}, "
+          f"labels from {self.label_source}.")
+
+  def decode_spec(self) -> decode.DecodeSpec:
+    subset = get_subset(self.subset)
+    return decode.DecodeSpec(
+        image_size=self.image_size, frame_stride=self.frame_stride,
+        preview_hw=self.bottom_preview_size, jpeg_quality=self.jpeg_quality,
+        label_source=self.label_source, color=subset.color, object_name=subset.object)
+
+
+class Builder(tfds.core.ShardBasedBuilder):
+  """CloudGripper-Push-1K: top-camera videos of planar pushing -> trajectory grid."""
+
+  VERSION = tfds.core.Version("1.0.0")
+  RELEASE_NOTES: ClassVar[dict[str, str]] = {"1.0.0": "Initial release: 18 sub-datasets of CloudGripper-Push-1K."}
+  BUILDER_CONFIGS: ClassVar[list[CloudgripperPushConfig]] = [CloudgripperPushConfig(name=name) for name in SUBSET_NAMES]
+  DEFAULT_BUILDER_CONFIG_NAME = "ball_single"
+  MANUAL_DOWNLOAD_INSTRUCTIONS = _MANUAL_DOWNLOAD_INSTRUCTIONS
+
+  def __init__(self, *, num_workers: int = 0, **kwargs):
+    """`num_workers`: decoding processes, 0 = one per CPU core (how, not what, to build)."""
+    if num_workers < 0:
+      raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    self._num_workers = num_workers
+    super().__init__(**kwargs)
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    cfg = self.builder_config
+    n = cfg.decode_spec().num_frames
+    s = cfg.image_size
+    features = tfds.features.FeaturesDict({
+        "video": frames_feature(
+            n, (s, s, 3), f"top camera (occluded view), frames 0, {cfg.frame_stride}, ... "
+            f"resized to {s}x{s}, RGB"),
+        "bottom_video": frames_feature(
+            n, (*cfg.bottom_preview_size, 3), "bottom camera preview for plots, RGB"),
+        "trajectory": tfds.features.Tensor(
+            shape=(decode.FRAMES, 2), dtype=np.float32,
+            doc="target (row, col) per frame, bottom-video pixels"),
+        "label": tfds.features.Tensor(
+            shape=GRID_HW, dtype=np.float32,
+            doc="occupancy grid of every second trajectory point, 12 rows x 16 cols"),
+        "occlusion_rate": tfds.features.Scalar(
+            dtype=np.float32, doc="authors' occlusion rate of the target in the top video"),
+        "id": tfds.features.Text(doc="top video path relative to the manual dir"),
+        "object": tfds.features.Text(doc="object folder, e.g. Ball"),
+        "background": tfds.features.Text(doc="background folder, e.g. Single"),
+        "session": tfds.features.Text(doc="session folder, e.g. 20230817_2"),
+        "robot": tfds.features.Text(doc="robot folder, e.g. robotCR19"),
+    })
+    return self.dataset_info_from_configs(
+        features=features,
+        supervised_keys=("video", "label"),
+        homepage="https://cloudgripper.org",
+        metadata=tfds.core.MetadataDict(
+            subset=cfg.subset, image_size=cfg.image_size, frame_stride=cfg.frame_stride,
+            bottom_preview_size=list(cfg.bottom_preview_size),
+            jpeg_quality=cfg.jpeg_quality, label_source=cfg.label_source),
+    )
+
+  def _download_and_prepare(self, dl_manager, download_config=None) -> None:
+    self._skipped: list[dict[str, str]] = []
+    self._found: dict[str, int] = {}
+    self._pool: decode.DecodePool | None = None
+    try:
+      super()._download_and_prepare(dl_manager, download_config)
+    finally:
+      if self._pool is not None:
+        self._pool.close()
+        self._pool = None
+    self._check_and_report()
+
+  def _shard_iterators_per_split(self, dl_manager) -> dict[str, list[Any]]:
+    cfg = self.builder_config
+    manual_dir = Path(str(dl_manager.manual_dir))
+    recordings = layout.find_recordings(
+        manual_dir, cfg.subset, layout.resolve_folder_map(cfg.folder_map))
+    by_split = {split: [r for r in recordings if r.split == split] for split in SPLITS}
+    for split, recs in by_split.items():
+      if not recs:
+        raise BuildError(
+            f"{manual_dir}: subset {cfg.subset!r} has no {split} recordings "
+            f"({'inside' if split == 'test' else 'outside'} Test/ folders)")
+      self._found[split] = len(recs)
+    logging.info("%s: %s", cfg.name, ", ".join(f"{len(v)} {k}" for k, v in by_split.items()))
+    workers = min(self._num_workers or multiprocessing.cpu_count(), len(recordings))
+    self._pool = decode.DecodePool(workers)
+    spec = cfg.decode_spec()
+    per = cfg.recordings_per_shard
+    return {
+        split: [functools.partial(self._generate_shard, recs[i:i + per], spec)
+                for i in range(0, len(recs), per)]
+        for split, recs in by_split.items()
+    }
+
+  def _generate_shard(self, recordings: list[layout.Recording],
+                      spec: decode.DecodeSpec) -> Iterator[tuple[str, dict[str, Any]]]:
+    pool = self._pool or decode.DecodePool(1)
+    outcomes = pool.imap(decode.decode_or_skip, [(r, spec) for r in recordings])
+    for rec, (example, skip) in zip(recordings, outcomes, strict=True):
+      if example is None:
+        kind, reason = skip
+        logging.warning("skipping %s: %s", rec.id, reason)
+        self._skipped.append({"id": rec.id, "split": rec.split, "kind": kind, "reason": reason})
+        continue
+      yield rec.id, example
+
+  def _check_and_report(self) -> None:
+    """Writes skipped.json; fails the build on an empty split or too many skips."""
+    cfg = self.builder_config
+    total = sum(self._found.values())
+    kinds = collections.Counter(s["kind"] for s in self._skipped)
+    report = {
+        "config": cfg.name,
+        "subset": cfg.subset,
+        "recordings": self._found,
+        "examples": {split: self.info.splits[split].num_examples for split in SPLITS},
+        "skipped_count": len(self._skipped),
+        "skipped_by_kind": dict(kinds),
+        "skipped": self._skipped,
+    }
+    text = json.dumps(report, indent=1)
+    (self.data_path / SKIPPED_FILE).write_text(text)
+    if self._skipped:
+      logging.warning("%s: skipped %d of %d recordings (%s); details in %s", cfg.name,
+                      len(self._skipped), total,
+                      ", ".join(f"{k}: {v}" for k, v in kinds.most_common()),
+                      self._final_dir() / SKIPPED_FILE)
+    problems = [f"split {split!r} is empty: all {self._found[split]} recordings skipped"
+                for split in SPLITS if report["examples"][split] == 0]
+    if len(self._skipped) > cfg.max_skipped_fraction * total:
+      problems.append(f"{len(self._skipped)} of {total} recordings skipped, more than "
+                      f"max_skipped_fraction={cfg.max_skipped_fraction}")
+    # The incomplete dataset directory is deleted on failure: keep the report beside it.
+    failed = self.data_path.parent / f"{self.version}-{SKIPPED_FILE}"
+    if not problems:
+      failed.unlink(missing_ok=True)  # from an earlier failed build
+    else:
+      failed.write_text(text)
+      examples = "; ".join(f"{s['id']}: {s['reason']}" for s in self._skipped[:5])
+      raise BuildError(
+          f"cloudgripper_push/{cfg.name}: {'; '.join(problems)}. Skipped by kind: "
+          f"{dict(kinds.most_common())}. First: {examples}. Full list: {failed}")
+
+  def _final_dir(self) -> epath.Path:
+    # During the build self.data_path is a temporary sibling of the final directory.
+    return self.data_path.parent / str(self.version)
