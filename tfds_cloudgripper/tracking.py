@@ -55,16 +55,17 @@ COLOR_RANGES: Mapping[str, tuple[HsvRange, ...]] = types.MappingProxyType({
 })
 
 # Unoccluded target area in a full-resolution (1280x720) top frame, per object:
-# 7000 (Ball) and 10000 (Foam) are the authors'. For the cube and the
-# icosahedron, which the authors' script does not cover, the value is the
-# simulator's unoccluded target area at the far end of the plate (its 5th
-# percentile over recordings: bench/RESULTS.md, simulate section), so an
-# unoccluded object reads about 0.
+# 7000 (Ball) and 10000 (Foam) are the authors'. The authors' script has none
+# for the cube and the icosahedron; theirs is the simulator's unoccluded area
+# of the target at the far end of the plate (the 5th percentile over frames
+# rendered without the gripper, decoded from mp4v: cube 19330, icosahedron
+# 10913; the ball's is 11574), so a fully visible object reads about 0.
+# The green ball is a Ball.
 OCCLUSION_THRESHOLDS_PX: Mapping[str, float] = types.MappingProxyType({
     "ball": 7000.0,
     "foam": 10000.0,
-    "cube": 9000.0,
-    "icosahedron": 7500.0,
+    "cube": 19000.0,
+    "icosahedron": 10500.0,
 })
 _FULL_AREA = 1280 * 720
 
@@ -213,20 +214,3 @@ def format_positions(positions: np.ndarray) -> str:
   if positions.ndim != 2 or positions.shape[1] != 2:
     raise ValueError(f"expected (T, 2) positions, got shape {positions.shape}")
   return "".join(format_position(r, c) + "\n" for r, c in positions)
-
-
-def read_positions(path: str | Path) -> np.ndarray:
-  """Parses a Position file (`[row col]` per line) into a (T, 2) float64 array."""
-  path = Path(path)
-  rows = []
-  for n, line in enumerate(path.read_text().splitlines(), 1):
-    if not line.strip():
-      continue
-    parts = line.strip().strip("[]").split()
-    try:
-      if len(parts) != 2:
-        raise ValueError
-      rows.append((float(parts[0]), float(parts[1])))
-    except ValueError:
-      raise ValueError(f"{path}:{n}: expected '[row col]', got {line!r}") from None
-  return np.array(rows, np.float64).reshape(-1, 2)

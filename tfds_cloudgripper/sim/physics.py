@@ -291,7 +291,7 @@ def _plan_push(world: _World, rng: np.random.Generator) -> _Push | None:
     angle = theta + math.pi / 2  # the pusher's long side faces the push
     extent = _gripper_extent(angle)
     lo, hi = extent + 1.0, WORKSPACE_MM - extent - 1.0
-    if not (np.all(start >= lo) and np.all(start <= hi)) or not _clear(world, start):
+    if not (np.all(start >= lo) and np.all(start <= hi)) or not _clear(world, start, angle):
       continue
     length = min(length, _room(start, d, lo, hi))
     if length > 10.0:
@@ -306,12 +306,16 @@ def _gripper_extent(angle: float) -> np.ndarray:
   return np.array([c * half_l + s * half_d, s * half_l + c * half_d])
 
 
-def _clear(world: _World, point: np.ndarray) -> bool:
-  """The lowered pusher at `point` (any angle) overlaps no body."""
-  reach = math.hypot(GRIPPER_LENGTH_MM, GRIPPER_DEPTH_MM) / 2
-  return all(
-      np.linalg.norm(point - np.array(b.position)) > s.radius + reach + 1.0
-      for b, s in zip(world.bodies, world.specs, strict=True))
+def _clear(world: _World, point: np.ndarray, angle: float) -> bool:
+  """The pusher lowered at `point` with orientation `angle` overlaps no body."""
+  c, s = math.cos(angle), math.sin(angle)
+  for body, spec in zip(world.bodies, world.specs, strict=True):
+    dx, dy = np.array(body.position) - point
+    along, across = abs(c * dx + s * dy), abs(-s * dx + c * dy)  # in the pusher's frame
+    gap = math.hypot(max(along - GRIPPER_LENGTH_MM / 2, 0.0), max(across - GRIPPER_DEPTH_MM / 2, 0.0))
+    if gap < spec.radius + 1.0:
+      return False
+  return True
 
 
 def _room(start: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:

@@ -47,6 +47,9 @@ _FRAME_BGR = (205, 205, 200)  # aluminium walls
 _BASE_BGR = (62, 62, 66)  # the robot's base around the plate
 _GRIPPER_BGR = (48, 48, 52)
 _COLUMN_BGR = (150, 152, 155)
+# Fraction of the frame the walled plate spans: an unoccluded ball then covers
+# about the authors' occlusion thresholds (7000-10000 px at 1280x720).
+_FRAMING = 0.8
 _SHIFT = 4  # cv2 sub-pixel bits
 _ONE = 1 << _SHIFT
 
@@ -107,7 +110,7 @@ def top_camera(width: int, height: int) -> TopCamera:
   corners = np.array([(x, y, z) for x in (lo, hi) for y in (lo, hi) for z in (0.0, WALL_HEIGHT_MM)])
   uv, _ = unit.project(corners)
   span = uv.max(0) - uv.min(0)
-  focal = min(0.96 * width / span[0], 0.96 * height / span[1])
+  focal = _FRAMING * min(width / span[0], height / span[1])
   mid = (uv.max(0) + uv.min(0)) / 2
   principal = ((width - 1) / 2 - focal * mid[0], (height - 1) / 2 - focal * mid[1])
   return TopCamera(width, height, float(focal), principal, rotation, centre)
@@ -316,7 +319,7 @@ def _bottom_background(cam: BottomCamera, rng: np.random.Generator) -> np.ndarra
   """The plate from below: the dim robot above it, the walls' feet, the base outside."""
   h, w = cam.height, cam.width
   img = np.empty((h, w, 3), np.float32)
-  img[:] = (36, 36, 40)
+  img[:] = (44, 44, 48)
   # Out-of-focus lights and the gantry seen through the plate.
   glow = cv2.resize(rng.uniform(0.0, 1.0, (4, 5)).astype(np.float32), (w, h),
                     interpolation=cv2.INTER_CUBIC)
@@ -364,7 +367,7 @@ def _draw_bottom(base: np.ndarray, cam: BottomCamera, traj: Trajectory, t: int) 
       outline = _box_outline(gx + c * ox, gy + s * ox, ga, GRIPPER_LENGTH_MM / 2 - 2,
                              GRIPPER_DEPTH_MM)
       pts = np.round(cam.to_pixels(outline)[:, ::-1] * _ONE).astype(np.int32)
-      cv2.fillPoly(img, [pts], (22.0, 22.0, 24.0), cv2.LINE_AA, _SHIFT)
+      cv2.fillPoly(img, [pts], (10.0, 10.0, 12.0), cv2.LINE_AA, _SHIFT)
   return img
 
 
