@@ -1,0 +1,97 @@
+"""Simulator throughput: recordings per second per core, at full and at test resolution.
+
+    .venv/bin/python bench/simulate_throughput.py [--repeats 3]
+
+One process, one OpenCV thread (= one core). Each recording is the whole job:
+physics, both cameras, mp4v encoding of 2 x 50 frames, the Position file.
+Prints medians over repeats and the full/test cost ratio (the baseline is the
+test resolution, measured in the same run), and the phase split of one
+full-resolution recording.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import subprocess
+import tempfile
+import time
+
+import cv2
+
+from tfds_cloudgripper import simulate
+from tfds_cloudgripper.sim import physics, render
+from tfds_cloudgripper.subsets import SUBSETS
+
+SIZES = {"test (top 128x72, bottom 160x120)": ((128, 72), (160, 120)),
+         "full (top 1280x720, bottom 640x480)": ((1280, 720), (640, 480))}
+SUBSET_NAMES = ("ball_single", "cube_triple", "icosahedron_quintuple_static")
+
+
+def machine() -> str:
+  try:
+    out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    model = next(line.split(":", 1)[1].strip() for line in out.splitlines()
+                 if line.startswith("Model name"))
+  except (OSError, subprocess.CalledProcessError, StopIteration):
+    model = platform.processor() or "unknown CPU"
+  return f"{model}, {os.cpu_count()} cores"
+
+
+def time_recordings(top, bottom, repeats: int) -> list[float]:
+  """Seconds per recording, one value per repeat (each repeat: one recording per subset)."""
+  per_rec = []
+  for r in range(repeats):
+    with tempfile.TemporaryDirectory() as out:
+      jobs = [simulate.plan_jobs(out, SUBSETS[n], 1, 0)[0] for n in SUBSET_NAMES]
+      t0 = time.perf_counter()
+      for job in jobs:
+        simulate.write_recording(job, r, top, bottom)
+      per_rec.append((time.perf_counter() - t0) / len(jobs))
+  return per_rec
+
+
+def phases(top, bottom) -> dict[str, float]:
+  sub = SUBSETS["cube_triple"]
+  rng = simulate.recording_rng(0, sub, 0)
+  t0 = time.perf_counter()
+  traj = physics.simulate(sub, rng)
+  t1 = time.perf_counter()
+  frames = list(render.render_recording(traj, top, bottom, rng))
+  t2 = time.perf_counter()
+  with tempfile.TemporaryDirectory() as out:
+    writer = cv2.VideoWriter(f"{out}/a.mp4", cv2.VideoWriter_fourcc(*"mp4v"), 5, top)
+    writer2 = cv2.VideoWriter(f"{out}/b.mp4", cv2.VideoWriter_fourcc(*"mp4v"), 5, bottom)
+    for a, b in frames:
+      writer.write(a)
+      writer2.write(b)
+    writer.release()
+    writer2.release()
+  t3 = time.perf_counter()
+  return {"physics": t1 - t0, "render": t2 - t1, "encode": t3 - t2}
+
+
+def main() -> int:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--repeats", type=int, default=3)
+  args = parser.parse_args()
+  cv2.setNumThreads(1)
+  print(f"machine: {machine()}; OpenCV threads: 1; subsets {', '.join(SUBSET_NAMES)}")
+  medians = {}
+  for label, (top, bottom) in SIZES.items():
+    times = time_recordings(top, bottom, args.repeats)
+    medians[label] = statistics.median(times)
+    print(f"{label}: {medians[label]:.3f} s/recording (median of {args.repeats}), "
+          f"{1 / medians[label]:.2f} recordings/s/core")
+  test, full = medians.values()
+  print(f"ratio full/test cost: {full / test:.1f}x")
+  split = phases(*SIZES["full (top 1280x720, bottom 640x480)"])
+  print("full-resolution phases (one cube_triple recording): "
+        + ", ".join(f"{k} {v:.2f} s" for k, v in split.items()))
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())
