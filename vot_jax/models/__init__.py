@@ -1,0 +1,23 @@
+"""The VOT model family (MaxViT, MaxViT-2 and Swin-T encoders) as flax.linen modules."""
+
+from vot_jax.models.vot import (
+  PRESETS,
+  VARIANTS,
+  VOT,
+  abstract_variables,
+  allowed_overrides,
+  count_params,
+  create_model,
+  flops_per_video,
+)
+
+__all__ = [
+  "PRESETS",
+  "VARIANTS",
+  "VOT",
+  "abstract_variables",
+  "allowed_overrides",
+  "count_params",
+  "create_model",
+  "flops_per_video",
+]

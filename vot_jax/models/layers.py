@@ -1,0 +1,183 @@
+"""Layers shared by the VOT encoders and the temporal transformer.
+
+Initialisers follow PyTorch's defaults (the reference is trained from scratch with them, on raw
+0..255 pixels), so the starting point of training matches the reference, not only its shapes.
+"""
+
+from collections.abc import Callable
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Dtype = Any
+Initializer = Callable[..., jax.Array]
+
+# torch.nn.LayerNorm / F.layer_norm default epsilon.
+LN_EPSILON = 1e-5
+
+# PyTorch's default Linear/Conv weight init, kaiming_uniform(a=sqrt(5)), is U(-1/sqrt(fan_in), ...).
+torch_kernel_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
+def torch_bias_init(fan_in: int) -> Initializer:
+  """PyTorch's default bias init for a layer with `fan_in` inputs: U(-1/sqrt(fan_in), ...)."""
+  bound = 1.0 / np.sqrt(fan_in)
+
+  def init(key: jax.Array, shape: tuple[int, ...], dtype: Dtype = jnp.float32) -> jax.Array:
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+  return init
+
+
+def dense(
+  features: int,
+  fan_in: int,
+  *,
+  use_bias: bool = True,
+  dtype: Dtype = jnp.float32,
+  param_dtype: Dtype = jnp.float32,
+  name: str | None = None,
+) -> nn.Dense:
+  """nn.Dense with PyTorch's default initialisation (needs `fan_in` for the bias bound)."""
+  return nn.Dense(
+    features,
+    use_bias=use_bias,
+    dtype=dtype,
+    param_dtype=param_dtype,
+    kernel_init=torch_kernel_init,
+    bias_init=torch_bias_init(fan_in),
+    name=name,
+  )
+
+
+def layer_norm(
+  *, use_bias: bool, dtype: Dtype, param_dtype: Dtype, name: str | None = None
+) -> nn.LayerNorm:
+  """LayerNorm with torch's epsilon; statistics are reduced in float32 under bfloat16.
+
+  The reference's own LayerNorm has a learned gain and a fixed zero bias (`use_bias=False`);
+  Swin uses torch.nn.LayerNorm (`use_bias=True`).
+  """
+  return nn.LayerNorm(
+    epsilon=LN_EPSILON, use_bias=use_bias, dtype=dtype, param_dtype=param_dtype, name=name
+  )
+
+
+def gelu(x: jax.Array) -> jax.Array:
+  """Exact (erf) GELU, as torch.nn.GELU()."""
+  return nn.gelu(x, approximate=False)
+
+
+def relative_position_index(window: int) -> np.ndarray:
+  """(w*w, w*w) int32 index into a (2w-1)**2 table of relative offsets between window cells.
+
+  A static numpy constant, so the bias is gathered once per layer at trace time from a
+  (heads, w*w, w*w)-sized lookup and then broadcast over every window.
+  """
+  coords = np.stack(np.meshgrid(np.arange(window), np.arange(window), indexing="ij"), -1)
+  coords = coords.reshape(-1, 2)
+  rel = coords[:, None, :] - coords[None, :, :] + (window - 1)
+  return (rel[..., 0] * (2 * window - 1) + rel[..., 1]).astype(np.int32)
+
+
+def block_partition(x: jax.Array, window: int) -> jax.Array:
+  """(B, H, W, C) -> (B, H/w, W/w, w, w, C): non-overlapping w x w windows of adjacent pixels."""
+  b, h, w, c = x.shape
+  x = x.reshape(b, h // window, window, w // window, window, c)
+  return x.transpose(0, 1, 3, 2, 4, 5)
+
+
+def block_merge(x: jax.Array) -> jax.Array:
+  """Inverse of `block_partition`."""
+  b, nh, nw, wh, ww, c = x.shape
+  return x.transpose(0, 1, 3, 2, 4, 5).reshape(b, nh * wh, nw * ww, c)
+
+
+def grid_partition(x: jax.Array, grid: int) -> jax.Array:
+  """(B, H, W, C) -> (B, H/g, W/g, g, g, C): each group is a g x g grid of pixels H/g, W/g apart.
+
+  Pixel (i, j) lands in group (i % (H/g), j % (W/g)) at cell (i // (H/g), j // (W/g)).
+  """
+  b, h, w, c = x.shape
+  x = x.reshape(b, grid, h // grid, grid, w // grid, c)
+  return x.transpose(0, 2, 4, 1, 3, 5)
+
+
+def grid_merge(x: jax.Array) -> jax.Array:
+  """Inverse of `grid_partition`."""
+  b, nh, nw, gh, gw, c = x.shape
+  return x.transpose(0, 3, 1, 4, 2, 5).reshape(b, gh * nh, gw * nw, c)
+
+
+def attention(
+  q: jax.Array,
+  k: jax.Array,
+  v: jax.Array,
+  *,
+  bias: jax.Array | None = None,
+  mask: jax.Array | None = None,
+  dropout_rate: float = 0.0,
+  deterministic: bool = True,
+  dropout_rng: jax.Array | None = None,
+) -> jax.Array:
+  """Scaled dot-product attention, q (B, T, N, H), k/v (B, S, K, H) with N % K == 0.
+
+  bias/mask broadcast to (B, N, T, S). Without dropout on the attention weights this is
+  `jax.nn.dot_product_attention` (softmax in float32); the reference drops attention weights
+  in training, which that function cannot do, so then the same maths is written out here,
+  also with the softmax in float32.
+  """
+  if deterministic or dropout_rate == 0.0:
+    return jax.nn.dot_product_attention(q, k, v, bias=bias, mask=mask)
+  n, kv_heads = q.shape[-2], k.shape[-2]
+  if kv_heads != n:
+    k = jnp.repeat(k, n // kv_heads, axis=-2)
+    v = jnp.repeat(v, n // kv_heads, axis=-2)
+  logits = jnp.einsum("btnh,bsnh->bnts", q, k, preferred_element_type=jnp.float32)
+  logits = logits * (1.0 / np.sqrt(q.shape[-1]))
+  if bias is not None:
+    logits = logits + bias.astype(jnp.float32)
+  if mask is not None:
+    logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
+  probs = jax.nn.softmax(logits, axis=-1)
+  keep = jax.random.bernoulli(dropout_rng, 1.0 - dropout_rate, probs.shape)
+  probs = jnp.where(keep, probs / (1.0 - dropout_rate), 0.0).astype(v.dtype)
+  return jnp.einsum("bnts,bsnh->btnh", probs, v)
+
+
+class FeedForward(nn.Module):
+  """Pre-norm MLP: LayerNorm -> Dense(mult*dim) -> GELU -> Dropout -> Dense(dim) -> Dropout."""
+
+  mult: int = 4
+  dropout: float = 0.0
+  norm_bias: bool = False
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
+    dim = x.shape[-1]
+    kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+    x = layer_norm(use_bias=self.norm_bias, name="norm", **kw)(x)
+    x = dense(dim * self.mult, dim, name="fc1", **kw)(x)
+    x = gelu(x)
+    x = nn.Dropout(self.dropout, deterministic=not train)(x)
+    x = dense(dim, dim * self.mult, name="fc2", **kw)(x)
+    return nn.Dropout(self.dropout, deterministic=not train)(x)
+
+
+def posemb_sincos_1d(length: int, dim: int, temperature: float = 10000.0) -> jax.Array:
+  """(length, dim) float32 sinusoidal embedding: [sin(n * w_k), cos(n * w_k)], k < dim/2.
+
+  Frequencies w_k = temperature ** -(k / (dim/2 - 1)), as the reference (which spans the
+  full range 1 .. 1/temperature, unlike the usual k / (dim/2)).
+  """
+  if dim % 2 or dim < 4:
+    raise ValueError(f"sinusoidal embedding needs an even dim >= 4, got {dim}")
+  half = dim // 2
+  omega = 1.0 / temperature ** (jnp.arange(half, dtype=jnp.float32) / (half - 1))
+  angles = jnp.arange(length, dtype=jnp.float32)[:, None] * omega[None, :]
+  return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=1)

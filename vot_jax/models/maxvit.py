@@ -1,0 +1,298 @@
+"""MaxViT per-frame encoder (and MaxViT-2: block attention twice), NHWC throughout.
+
+Each block: MBConv (BatchNorm, squeeze-excitation) -> block attention + MLP -> grid (MaxViT) or
+block (MaxViT-2) attention + MLP. Attention has a learned relative position bias per head.
+The reference's MBConv uses BatchNorm, kept here: training updates the "batch_stats"
+collection (see vot.py).
+"""
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from vot_jax.models.layers import (
+  Dtype,
+  FeedForward,
+  attention,
+  block_merge,
+  block_partition,
+  dense,
+  gelu,
+  grid_merge,
+  grid_partition,
+  layer_norm,
+  relative_position_index,
+  torch_bias_init,
+  torch_kernel_init,
+)
+
+PARTITIONS = ("block", "grid")
+
+
+@dataclasses.dataclass(frozen=True)
+class MaxViTConfig:
+  """Encoder sizes. Defaults are the reference's (stem 64, widths 96..768, window 7)."""
+
+  stem_dim: int = 64
+  dims: tuple[int, ...] = (96, 192, 384, 768)
+  depths: tuple[int, ...] = (1, 1, 1, 1)
+  dim_head: int = 32
+  window: int = 7
+  mbconv_expansion: int = 4
+  mbconv_shrinkage: float = 0.25
+  dropout: float = 0.1
+  # "grid" is MaxViT; "block" is MaxViT-2 (both attentions over the same local windows).
+  second_attention: str = "grid"
+
+  def __post_init__(self):
+    if len(self.dims) != len(self.depths) or not self.dims:
+      raise ValueError(f"MaxViTConfig: dims {self.dims} and depths {self.depths} must match")
+    if any(d % self.dim_head for d in self.dims):
+      raise ValueError(f"MaxViTConfig: dims {self.dims} must be multiples of {self.dim_head}")
+    if self.second_attention not in PARTITIONS:
+      raise ValueError(f"MaxViTConfig: second_attention must be one of {PARTITIONS}")
+
+  @property
+  def out_dim(self) -> int:
+    return self.dims[-1]
+
+  def check_image_size(self, image_size: int) -> None:
+    """Raise ValueError unless every stage's feature map splits into whole windows."""
+    size = image_size
+    for stage in range(len(self.dims) + 1):
+      if size % 2:
+        raise ValueError(f"MaxViT: image_size {image_size} halves to odd {size} at stage {stage}")
+      size //= 2
+      if stage and size % self.window:
+        raise ValueError(
+          f"MaxViT: image_size {image_size} gives a {size}x{size} map at stage {stage}, "
+          f"not a multiple of window {self.window}"
+        )
+
+
+def conv(
+  features: int,
+  fan_in: int,
+  kernel: int,
+  *,
+  stride: int = 1,
+  dtype: Dtype,
+  param_dtype: Dtype,
+  name: str,
+) -> nn.Conv:
+  """torch.nn.Conv2d(padding=kernel//2) equivalent with PyTorch's default initialisation."""
+  pad = kernel // 2
+  return nn.Conv(
+    features,
+    (kernel, kernel),
+    strides=(stride, stride),
+    padding=((pad, pad), (pad, pad)),
+    kernel_init=torch_kernel_init,
+    bias_init=torch_bias_init(fan_in),
+    dtype=dtype,
+    param_dtype=param_dtype,
+    name=name,
+  )
+
+
+def depthwise_conv(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
+  """Depthwise 'same'-padded convolution of (N, H, W, C) with a (k, k, 1, C) kernel.
+
+  Written as k*k shifted, strided multiply-adds: XLA's CPU grouped convolution is about 20x
+  slower here, and its gradient far more (26 s vs 1.3 s at the paper's stage-1 size).
+  """
+  k = kernel.shape[0]
+  n, h, w, c = x.shape
+  pad = k // 2
+  ho, wo = (h + 2 * pad - k) // stride + 1, (w + 2 * pad - k) // stride + 1
+  xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+  out = jnp.zeros((n, ho, wo, c), x.dtype)
+  for i in range(k):
+    for j in range(k):
+      window = xp[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride]
+      out = out + window * kernel[i, j, 0]
+  return out
+
+
+class DepthwiseConv(nn.Module):
+  """torch.nn.Conv2d(C, C, k, stride, padding=k//2, groups=C) with PyTorch's default init."""
+
+  kernel_size: int = 3
+  stride: int = 1
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    k, c = self.kernel_size, x.shape[-1]
+    kernel = self.param("kernel", torch_kernel_init, (k, k, 1, c), self.param_dtype)
+    bias = self.param("bias", torch_bias_init(k * k), (c,), self.param_dtype)
+    x = x.astype(self.dtype)
+    return depthwise_conv(x, kernel.astype(self.dtype), self.stride) + bias.astype(self.dtype)
+
+
+def batch_norm(train: bool, dtype: Dtype, param_dtype: Dtype, name: str) -> nn.BatchNorm:
+  """torch.nn.BatchNorm2d defaults: momentum 0.1 (flax: 0.9 decay), epsilon 1e-5."""
+  return nn.BatchNorm(
+    use_running_average=not train,
+    momentum=0.9,
+    epsilon=1e-5,
+    dtype=dtype,
+    param_dtype=param_dtype,
+    name=name,
+  )
+
+
+class SqueezeExcitation(nn.Module):
+  """Channel gate: mean over space -> Dense(no bias) -> SiLU -> Dense(no bias) -> sigmoid."""
+
+  hidden: int
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    dim = x.shape[-1]
+    kw = {"dtype": self.dtype, "param_dtype": self.param_dtype, "use_bias": False}
+    gate = jnp.mean(x, axis=(1, 2), keepdims=True)
+    gate = nn.silu(dense(self.hidden, dim, name="reduce", **kw)(gate))
+    gate = nn.sigmoid(dense(dim, self.hidden, name="expand", **kw)(gate))
+    return x * gate
+
+
+class MBConv(nn.Module):
+  """1x1 expand -> BN -> GELU -> 3x3 depthwise (stride 2 if downsampling) -> BN -> GELU -> SE
+  -> 1x1 project -> BN; residual only when the shape is kept (as the reference)."""
+
+  features: int
+  downsample: bool
+  expansion: int = 4
+  shrinkage: float = 0.25
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
+    dim_in = x.shape[-1]
+    hidden = self.expansion * self.features
+    kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+    # 1x1 convolutions as Dense layers: the same map, and a faster gradient on CPU.
+    y = dense(hidden, dim_in, name="expand", **kw)(x)
+    y = gelu(batch_norm(train, name="expand_bn", **kw)(y))
+    stride = 2 if self.downsample else 1
+    y = DepthwiseConv(3, stride, name="depthwise", **kw)(y)
+    y = gelu(batch_norm(train, name="depthwise_bn", **kw)(y))
+    y = SqueezeExcitation(int(hidden * self.shrinkage), name="se", **kw)(y)
+    y = dense(self.features, hidden, name="project", **kw)(y)
+    y = batch_norm(train, name="project_bn", **kw)(y)
+    if dim_in == self.features and not self.downsample:
+      y = y + x
+    return y
+
+
+class WindowAttention(nn.Module):
+  """Pre-norm multi-head self-attention inside windows, with a learned relative position bias.
+
+  Input (B, nH, nW, w, w, C): nH x nW independent windows of w x w tokens. The bias is
+  looked up once, (1, heads, w*w, w*w), and broadcast over all windows.
+  """
+
+  dim_head: int = 32
+  dropout: float = 0.0
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
+    b, nh, nw, wh, ww, dim = x.shape
+    if wh != ww:
+      raise ValueError(f"WindowAttention: windows must be square, got {wh}x{ww}")
+    heads = dim // self.dim_head
+    kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+    x = layer_norm(use_bias=False, name="norm", **kw)(x)
+    qkv = dense(3 * dim, dim, use_bias=False, name="qkv", **kw)(x)
+    qkv = qkv.reshape(b * nh * nw, wh * ww, 3, heads, self.dim_head)
+    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    table = self.param(
+      "rel_pos_bias", nn.initializers.normal(1.0), ((2 * wh - 1) ** 2, heads), self.param_dtype
+    )
+    bias = table[relative_position_index(wh)].transpose(2, 0, 1)[None]
+    out = attention(
+      q,
+      k,
+      v,
+      bias=bias.astype(self.dtype),
+      dropout_rate=self.dropout,
+      deterministic=not train,
+      dropout_rng=self.make_rng("dropout") if train and self.dropout else None,
+    )
+    out = out.reshape(b, nh, nw, wh, ww, dim)
+    out = dense(dim, dim, use_bias=False, name="out", **kw)(out)
+    return nn.Dropout(self.dropout, deterministic=not train)(out)
+
+
+class PartitionAttention(nn.Module):
+  """Partition (block or grid) -> residual attention -> residual MLP -> merge back."""
+
+  partition: str
+  window: int
+  dim_head: int = 32
+  dropout: float = 0.0
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
+    if self.partition not in PARTITIONS:
+      raise ValueError(f"PartitionAttention: partition must be one of {PARTITIONS}")
+    split, merge = (
+      (block_partition, block_merge) if self.partition == "block" else (grid_partition, grid_merge)
+    )
+    kw = {"dtype": self.dtype, "param_dtype": self.param_dtype, "dropout": self.dropout}
+    x = split(x, self.window)
+    x = x + WindowAttention(self.dim_head, name="attention", **kw)(x, train=train)
+    x = x + FeedForward(name="mlp", **kw)(x, train=train)
+    return merge(x)
+
+
+class MaxViTBlock(nn.Module):
+  features: int
+  downsample: bool
+  config: MaxViTConfig
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
+    c = self.config
+    kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+    x = MBConv(
+      self.features, self.downsample, c.mbconv_expansion, c.mbconv_shrinkage, name="mbconv", **kw
+    )(x, train=train)
+    for name, partition in (("block_attention", "block"), ("second_attention", c.second_attention)):
+      x = PartitionAttention(partition, c.window, c.dim_head, c.dropout, name=name, **kw)(
+        x, train=train
+      )
+    return x
+
+
+class MaxViT(nn.Module):
+  """(N, S, S, 3) float images -> (N, S/32, S/32, dims[-1]) feature map (for 4 stages)."""
+
+  config: MaxViTConfig
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
+    c = self.config
+    kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+    # The reference stem has no activation between its two convolutions.
+    x = conv(c.stem_dim, 9 * x.shape[-1], 3, stride=2, name="stem_0", **kw)(x)
+    x = conv(c.stem_dim, 9 * c.stem_dim, 3, name="stem_1", **kw)(x)
+    for stage, (dim, depth) in enumerate(zip(c.dims, c.depths, strict=True)):
+      for i in range(depth):
+        x = MaxViTBlock(dim, i == 0, c, name=f"stage{stage}_block{i}", **kw)(x, train=train)
+    return x

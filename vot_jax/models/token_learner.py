@@ -1,0 +1,44 @@
+"""TokenLearner (v1.1): a per-token MLP scores each position for each output token; each
+output token is the spatial mean of the features weighted by its (unnormalised) scores."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from vot_jax.models.layers import Dtype, gelu, torch_bias_init
+
+
+def _grouped_kernel_init(fan_in_axis: int) -> nn.initializers.Initializer:
+  # PyTorch default for a grouped 1x1 conv: U(-1/sqrt(fan_in)), fan_in = channels per group.
+  return nn.initializers.variance_scaling(
+    1.0 / 3.0, "fan_in", "uniform", in_axis=fan_in_axis, out_axis=-1, batch_axis=(0,)
+  )
+
+
+class TokenLearner(nn.Module):
+  """(N, h, w, C) -> (N, num_tokens, C).
+
+  The reference computes the scores with two grouped 1x1 convolutions over the features
+  repeated once per token (groups = num_tokens); here the same weights, one (C -> ff_mult*C
+  -> 1) MLP per token, are applied without materialising the repeated input.
+  """
+
+  num_tokens: int = 8
+  ff_mult: int = 2
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    n, h, w, c = x.shape
+    g, f = self.num_tokens, self.ff_mult * c
+    w1 = self.param("w1", _grouped_kernel_init(-2), (g, c, f), self.param_dtype)
+    b1 = self.param("b1", torch_bias_init(c), (g, f), self.param_dtype)
+    w2 = self.param("w2", _grouped_kernel_init(-2), (g, f, 1), self.param_dtype)
+    b2 = self.param("b2", torch_bias_init(f), (g,), self.param_dtype)
+    x = x.astype(self.dtype).reshape(n, h * w, c)
+    hidden = jnp.einsum("nxc,gcf->nxgf", x, w1.astype(self.dtype)) + b1.astype(self.dtype)
+    hidden = gelu(hidden)
+    scores = jnp.einsum("nxgf,gf->nxg", hidden, w2[..., 0].astype(self.dtype))
+    scores = scores + b2.astype(self.dtype)
+    return jnp.einsum("nxc,nxg->ngc", x, scores) / (h * w)

@@ -1,0 +1,226 @@
+"""VOT: per-frame encoder -> TokenLearner -> frame embedding -> causal temporal transformer ->
+mean pool -> LayerNorm -> Dense to the (12, 16) occupancy grid.
+
+The model sees raw 0..255 pixels (no normalisation, as the reference). The reference's 192
+outputs are reshaped to a 16 x 12 (column-major) grid; here they are reshaped to (12, 16),
+rows x columns, the layout of this project's labels. Trained from scratch, the head learns
+whichever order the labels use, so nothing else changes.
+
+BatchNorm (MaxViT variants only, in MBConv as the reference) keeps running statistics in the
+"batch_stats" collection. A training step therefore calls
+
+    out, updates = model.apply(variables, video, train=True, rngs={"dropout": key},
+                               mutable=["batch_stats"])
+    variables = {**variables, **updates}
+
+which also works for Swin (it has no "batch_stats"; `updates` is then empty). With
+train=True the batch statistics are taken over every frame of every video in the batch (as
+the reference, which flattens videos into frames), so only train=False is causal in time.
+"""
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vot_jax.models.layers import Dtype, dense, layer_norm, posemb_sincos_1d
+from vot_jax.models.maxvit import MaxViT, MaxViTConfig
+from vot_jax.models.swin import Swin, SwinConfig
+from vot_jax.models.temporal import TemporalConfig, TemporalTransformer
+from vot_jax.models.token_learner import TokenLearner
+
+VARIANTS = ("maxvit", "maxvit2", "swin")
+PRESETS = ("paper", "tiny")
+GRID = (12, 16)
+
+
+class VOT(nn.Module):
+  """Video (B, T, S, S, 3), uint8 or float in 0..255 -> (B, 12, 16) float32."""
+
+  variant: str
+  image_size: int
+  spatial: MaxViTConfig | SwinConfig
+  temporal: TemporalConfig
+  num_tokens: int = 8
+  token_learner_ff_mult: int = 2
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  def setup(self):
+    kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+    encoder = MaxViT if isinstance(self.spatial, MaxViTConfig) else Swin
+    self.encoder = encoder(self.spatial, **kw)
+    self.token_learner = TokenLearner(self.num_tokens, self.token_learner_ff_mult, **kw)
+    self.transformer = TemporalTransformer(self.temporal, **kw)
+    self.norm = layer_norm(use_bias=False, **kw)
+    dim = self.spatial.out_dim
+    self.head = dense(GRID[0] * GRID[1], dim, **kw)
+
+  def _check_video(self, video: jax.Array) -> None:
+    s = self.image_size
+    if video.ndim != 5 or video.shape[2:] != (s, s, 3) or video.shape[1] < 1:
+      raise ValueError(
+        f"VOT({self.variant}): video must be (batch, frames >= 1, {s}, {s}, 3), got {video.shape}"
+      )
+    if not (video.dtype == jnp.uint8 or jnp.issubdtype(video.dtype, jnp.floating)):
+      raise ValueError(f"VOT({self.variant}): video must be uint8 or float, got {video.dtype}")
+
+  def temporal_features(self, video: jax.Array, train: bool = False) -> jax.Array:
+    """(B, T, num_tokens, D): tokens after the causal temporal stack."""
+    self._check_video(video)
+    b, t = video.shape[:2]
+    frames = video.reshape(b * t, *video.shape[2:]).astype(self.dtype)
+    feats = self.encoder(frames, train=train)
+    tokens = self.token_learner(feats)
+    tokens = tokens.reshape(b, t, self.num_tokens, tokens.shape[-1])
+    pos = posemb_sincos_1d(t, tokens.shape[-1]).astype(tokens.dtype)
+    return self.transformer(tokens + pos[None, :, None, :], train=train)
+
+  def __call__(self, video: jax.Array, train: bool = False) -> jax.Array:
+    tokens = self.temporal_features(video, train=train)
+    pooled = jnp.mean(tokens.astype(jnp.float32), axis=(1, 2)).astype(self.dtype)
+    logits = self.head(self.norm(pooled))
+    return logits.reshape(-1, *GRID).astype(jnp.float32)
+
+
+_TEMPORAL_PAPER = TemporalConfig()
+_TEMPORAL_TINY = TemporalConfig(depth=2, heads=8, dim_head=8)
+# Tiny: 64x64 frames, three stages down to a 4x4 map, window 4 (so block and grid
+# partitions differ in the first stages, and Swin's shifted windows are exercised).
+_CONFIGS: dict[tuple[str, str], dict[str, Any]] = {
+  ("maxvit", "paper"): {"image_size": 224, "spatial": MaxViTConfig(), "temporal": _TEMPORAL_PAPER},
+  ("maxvit2", "paper"): {
+    "image_size": 224,
+    "spatial": MaxViTConfig(second_attention="block"),
+    "temporal": _TEMPORAL_PAPER,
+  },
+  ("swin", "paper"): {"image_size": 224, "spatial": SwinConfig(), "temporal": _TEMPORAL_PAPER},
+  ("maxvit", "tiny"): {
+    "image_size": 64,
+    "spatial": MaxViTConfig(
+      stem_dim=16, dims=(16, 32, 64), depths=(1, 1, 1), dim_head=16, window=4
+    ),
+    "temporal": _TEMPORAL_TINY,
+  },
+  ("maxvit2", "tiny"): {
+    "image_size": 64,
+    "spatial": MaxViTConfig(
+      stem_dim=16,
+      dims=(16, 32, 64),
+      depths=(1, 1, 1),
+      dim_head=16,
+      window=4,
+      second_attention="block",
+    ),
+    "temporal": _TEMPORAL_TINY,
+  },
+  ("swin", "tiny"): {
+    "image_size": 64,
+    "spatial": SwinConfig(
+      embed_dim=16, depths=(2, 2, 2), heads=(1, 2, 4), head_dim=16, window=4, downscaling=(4, 2, 2)
+    ),
+    "temporal": _TEMPORAL_TINY,
+  },
+}
+
+_TOP_LEVEL = ("image_size", "num_tokens", "token_learner_ff_mult", "dtype", "param_dtype")
+_TEMPORAL_PREFIX = "temporal_"
+
+
+def allowed_overrides(variant: str) -> tuple[str, ...]:
+  """Names `create_model` accepts as overrides for `variant`."""
+  spatial = MaxViTConfig if variant.startswith("maxvit") else SwinConfig
+  return (
+    *_TOP_LEVEL,
+    *(f.name for f in dataclasses.fields(spatial)),
+    *(_TEMPORAL_PREFIX + f.name for f in dataclasses.fields(TemporalConfig)),
+  )
+
+
+def create_model(variant: str, preset: str = "paper", **overrides: Any) -> VOT:
+  """The VOT model `variant` ("maxvit", "maxvit2", "swin") at `preset` ("paper", "tiny").
+
+  Overrides replace single sizes, e.g. `create_model("swin", "tiny", dtype="bfloat16",
+  window=2, temporal_depth=1)`: top-level fields, encoder config fields, and temporal config
+  fields prefixed "temporal_" (see `allowed_overrides`).
+  """
+  if variant not in VARIANTS:
+    raise ValueError(f"create_model: unknown variant {variant!r}; allowed: {VARIANTS}")
+  if preset not in PRESETS:
+    raise ValueError(f"create_model: unknown preset {preset!r}; allowed: {PRESETS}")
+  allowed = allowed_overrides(variant)
+  unknown = sorted(set(overrides) - set(allowed))
+  if unknown:
+    raise ValueError(f"create_model: unknown overrides {unknown}; allowed: {allowed}")
+  cfg = dict(_CONFIGS[(variant, preset)])
+  spatial_fields = {f.name for f in dataclasses.fields(cfg["spatial"])}
+  spatial = {k: v for k, v in overrides.items() if k in spatial_fields}
+  temporal = {
+    k[len(_TEMPORAL_PREFIX) :]: v for k, v in overrides.items() if k.startswith(_TEMPORAL_PREFIX)
+  }
+  if variant == "maxvit2" and spatial.get("second_attention", "block") != "block":
+    raise ValueError("create_model: maxvit2 is defined by second_attention='block'")
+  cfg["spatial"] = dataclasses.replace(cfg["spatial"], **spatial)
+  cfg["temporal"] = dataclasses.replace(cfg["temporal"], **temporal)
+  cfg.update({k: v for k, v in overrides.items() if k in _TOP_LEVEL})
+  for key in ("dtype", "param_dtype"):
+    if key in cfg:
+      cfg[key] = jnp.dtype(cfg[key])
+  cfg["spatial"].check_image_size(cfg["image_size"])
+  return VOT(variant=variant, **cfg)
+
+
+def count_params(params: Any) -> int:
+  """Number of scalars in a parameter tree (given full variables, counts only "params")."""
+  if isinstance(params, dict) and "params" in params:
+    params = params["params"]
+  return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
+
+
+def abstract_variables(model: VOT, frames: int = 1, batch: int = 1) -> Any:
+  """Shapes and dtypes of `model.init`'s variables, computed without allocating them."""
+  s = model.image_size
+  video = jax.ShapeDtypeStruct((batch, frames, s, s, 3), jnp.uint8)
+  return jax.eval_shape(model.init, {"params": jax.random.key(0)}, video)
+
+
+def _flops(compiled: Any) -> float:
+  cost = compiled.cost_analysis()
+  if isinstance(cost, list | tuple):
+    cost = cost[0]
+  return float(cost["flops"])
+
+
+def flops_per_video(model: VOT, frames: int = 25, batch: int = 1) -> dict[str, float]:
+  """XLA cost-analysis FLOPs per video: {"forward": eval forward, "forward_backward": gradient
+  of an MSE loss w.r.t. the parameters in training mode (dropout, batch statistics)}.
+
+  Compiles both functions for `batch` videos of `frames` frames at `model.image_size`
+  (abstract inputs: nothing model-sized is allocated); about a minute per paper model on CPU.
+  """
+  s = model.image_size
+  variables = abstract_variables(model, frames=1)
+  video = jax.ShapeDtypeStruct((batch, frames, s, s, 3), jnp.uint8)
+  target = jax.ShapeDtypeStruct((batch, *GRID), jnp.float32)
+
+  def forward(variables, video):
+    return model.apply(variables, video, train=False)
+
+  def loss(params, others, video, target):
+    out, _ = model.apply(
+      {"params": params, **others},
+      video,
+      train=True,
+      rngs={"dropout": jax.random.key(0)},
+      mutable=["batch_stats"],
+    )
+    return jnp.mean((out - target) ** 2)
+
+  params = variables["params"]
+  others = {k: v for k, v in variables.items() if k != "params"}
+  fwd = jax.jit(forward).lower(variables, video).compile()
+  bwd = jax.jit(jax.grad(loss)).lower(params, others, video, target).compile()
+  return {"forward": _flops(fwd) / batch, "forward_backward": _flops(bwd) / batch}
