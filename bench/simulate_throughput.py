@@ -12,6 +12,7 @@ full-resolution recording.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import statistics
@@ -20,8 +21,9 @@ import tempfile
 import time
 
 import cv2
+import numpy as np
 
-from tfds_cloudgripper import simulate
+from tfds_cloudgripper import simulate, tracking
 from tfds_cloudgripper.sim import physics, render
 from tfds_cloudgripper.subsets import SUBSETS
 
@@ -73,10 +75,40 @@ def phases(top, bottom) -> dict[str, float]:
   return {"physics": t1 - t0, "render": t2 - t1, "encode": t3 - t2}
 
 
+def unoccluded_areas(recordings: int) -> None:
+  """Target-mask area (px) in full-resolution top frames rendered without the gripper, via mp4v.
+
+  The basis of the cube and icosahedron occlusion thresholds in tracking.py.
+  """
+  for name in ("ball_single", "foam_single", "cube_single", "icosahedron_single",
+               "ball_green_single"):
+    sub, areas = SUBSETS[name], []
+    for i in range(recordings):
+      rng = simulate.recording_rng(0, sub, i)
+      traj = physics.simulate(sub, rng)
+      gripper = traj.gripper.copy()
+      gripper[:, 0], gripper[:, 3] = -5000.0, 500.0  # out of the camera's view
+      traj = dataclasses.replace(traj, gripper=gripper)
+      with tempfile.TemporaryDirectory() as out:
+        writer = cv2.VideoWriter(f"{out}/a.mp4", cv2.VideoWriter_fourcc(*"mp4v"), 5, (1280, 720))
+        for top, _ in render.render_recording(traj, (1280, 720), (32, 24), rng):
+          writer.write(top)
+        writer.release()
+        areas += [tracking.color_mask(f, sub.color).sum() for f in tracking.read_video(
+            f"{out}/a.mp4")]
+    p5, p50 = np.percentile(areas, [5, 50])
+    print(f"unoccluded area {name}: p5 {p5:.0f} px, p50 {p50:.0f} px ({len(areas)} frames)")
+
+
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--areas", type=int, default=0, metavar="N",
+                      help="instead: unoccluded top-view target areas over N recordings each")
   args = parser.parse_args()
+  if args.areas:
+    unoccluded_areas(args.areas)
+    return 0
   cv2.setNumThreads(1)
   print(f"machine: {machine()}; OpenCV threads: 1; subsets {', '.join(SUBSET_NAMES)}")
   medians = {}

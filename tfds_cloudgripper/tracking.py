@@ -58,13 +58,14 @@ COLOR_RANGES: Mapping[str, tuple[HsvRange, ...]] = types.MappingProxyType({
 # 7000 (Ball) and 10000 (Foam) are the authors'. The authors' script has none
 # for the cube and the icosahedron; theirs is the simulator's unoccluded area
 # of the target at the far end of the plate (the 5th percentile over frames
-# rendered without the gripper, decoded from mp4v: cube 19330, icosahedron
-# 10913; the ball's is 11574), so a fully visible object reads about 0.
+# rendered without the gripper, decoded from mp4v: cube 18506, icosahedron
+# 10855, rounded down; the ball's is 11573; `bench/simulate_throughput.py
+# --areas 4`), so a fully visible object reads about 0.
 # The green ball is a Ball.
 OCCLUSION_THRESHOLDS_PX: Mapping[str, float] = types.MappingProxyType({
     "ball": 7000.0,
     "foam": 10000.0,
-    "cube": 19000.0,
+    "cube": 18000.0,
     "icosahedron": 10500.0,
 })
 _FULL_AREA = 1280 * 720
