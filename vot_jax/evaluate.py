@@ -1,0 +1,228 @@
+"""Evaluation: prediction error (PE) over a whole test split, and the generalisation gap.
+
+    python -m vot_jax.evaluate --workdir W --subset ball_double [--manual-dir RAW --data-dir D]
+
+PE (the reference's loss, on the 255 scale) = mean over test videos of the mean
+over the 12 x 16 cells of (255 R - 255 P)^2. Every test video counts once: the
+last batch is padded and the padding masked out. The training loss is the same
+function (`prediction_error`) without a mask.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from vot_jax import data, parallel
+
+VARIABLES_DIR = "variables"  # the finished run's model variables, inside a workdir
+
+
+def per_video_error(pred: jax.Array, label: jax.Array) -> jax.Array:
+  """(B,) mean over the grid cells of (255 * label - 255 * pred)^2."""
+  diff = 255.0 * label.astype(jnp.float32) - 255.0 * pred.astype(jnp.float32)
+  return jnp.mean(jnp.square(diff), axis=tuple(range(1, diff.ndim)))
+
+
+def prediction_error(pred: jax.Array, label: jax.Array,
+                     mask: jax.Array | None = None) -> jax.Array:
+  """PE: mean over (unmasked) videos of `per_video_error`; the training loss when mask is None."""
+  err = per_video_error(pred, label)
+  if mask is None:
+    return jnp.mean(err)
+  mask = mask.astype(jnp.float32)
+  return jnp.sum(err * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def generalisation_gap(pe_cross: float, pe_scratch: float) -> float:
+  """GP: PE of a model on a new test set minus PE of the model trained on that set."""
+  return float(pe_cross) - float(pe_scratch)
+
+
+def make_predict_fn(model: Any, mesh: jax.sharding.Mesh):
+  """Jitted (variables, video) -> (pred, ...) with the batch split over "data"."""
+
+  def predict(variables, video):
+    return model.apply(variables, video, train=False)
+
+  return jax.jit(predict, in_shardings=(parallel.replicated(mesh), parallel.batch_sharding(mesh)),
+                 out_shardings=parallel.batch_sharding(mesh))
+
+
+def _global_ids(ids: np.ndarray, local_batch: int) -> np.ndarray:
+  """Every process's ids in the global arrays' row order: batch by batch, process 0 first.
+
+  Strings do not travel through jax: they are gathered as fixed-width bytes.
+  """
+  width = max(1, max((len(bytes(s)) for s in ids), default=1))
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+
+    width = int(np.max(multihost_utils.process_allgather(np.int32(width))))
+  raw = np.zeros((len(ids), width), np.uint8)
+  for i, s in enumerate(ids):
+    raw[i, : len(bytes(s))] = np.frombuffer(bytes(s), np.uint8)
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+
+    raw = np.asarray(multihost_utils.process_allgather(raw))  # (processes, rows, width)
+    p = raw.shape[0]
+    raw = raw.reshape(p, -1, local_batch, width).transpose(1, 0, 2, 3).reshape(-1, width)
+  return np.asarray([bytes(r).rstrip(b"\0").decode() for r in raw], dtype=object)
+
+
+def evaluate(model: Any, variables: Any, source: Any, batch_size: int,
+             mesh: jax.sharding.Mesh, workers: int = 0, progress: bool = False) -> dict[str, Any]:
+  """PE of `model` over every example of `source` (a tfds data source or like).
+
+  Returns {"pe", "num_videos", "pred" (N,12,16), "label", "id" (N,), "error" (N,)}.
+  Reusable: load a model once, call this for several test splits.
+  """
+  parallel.local_batch_size(batch_size, mesh)
+  predict = make_predict_fn(model, mesh)
+  preds, labels, masks, ids = [], [], [], []
+  batches = data.eval_batches(source, global_batch=batch_size, workers=workers,
+                              process_index=jax.process_index(),
+                              process_count=jax.process_count())
+  if progress and jax.process_index() == 0:
+    from tqdm import tqdm
+
+    batches = tqdm(batches, total=-(-len(source) // batch_size), unit="batch", desc="eval")
+  for local in batches:
+    g = parallel.to_global({k: local[k] for k in ("video", "label", "mask")}, mesh)
+    preds.append(parallel.to_host(predict(variables, g["video"])))
+    labels.append(parallel.to_host(g["label"]))
+    masks.append(parallel.to_host(g["mask"]))
+    ids.append(local["id"])
+  pred, label = np.concatenate(preds), np.concatenate(labels)
+  mask = np.concatenate(masks) > 0
+  id_arr = _global_ids(np.concatenate(ids), batch_size // jax.process_count())
+  pe = float(prediction_error(jnp.asarray(pred), jnp.asarray(label), jnp.asarray(mask)))
+  error = np.asarray(per_video_error(jnp.asarray(pred), jnp.asarray(label)))
+  return {"pe": pe, "num_videos": int(mask.sum()), "pred": pred[mask], "label": label[mask],
+          "id": id_arr[mask], "error": error[mask]}
+
+
+def save_evaluation(result: dict[str, Any], out_dir: str | os.PathLike, name: str,
+                    extra: dict[str, Any] | None = None) -> dict[str, Any]:
+  """Writes `name`.json (pe, counts) and `name`.npz (pred, label, id, error); returns the json."""
+  os.makedirs(out_dir, exist_ok=True)
+  summary = {"pe": result["pe"], "num_videos": result["num_videos"], **(extra or {})}
+  if jax.process_index() == 0:
+    np.savez(os.path.join(out_dir, f"{name}.npz"), pred=result["pred"], label=result["label"],
+             id=np.asarray(result["id"], dtype=str), error=result["error"])
+    _write_json(os.path.join(out_dir, f"{name}.json"), summary)
+  return summary
+
+
+def _write_json(path: str, obj: Any) -> None:
+  tmp = f"{path}.tmp"
+  with open(tmp, "w") as f:
+    json.dump(obj, f, indent=2, sort_keys=True)
+    f.write("\n")
+  os.replace(tmp, path)
+
+
+def read_config(workdir: str | os.PathLike) -> dict[str, Any]:
+  path = os.path.join(workdir, "config.json")
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except FileNotFoundError:
+    raise FileNotFoundError(f"{path}: no such file; is {workdir} a training workdir?") from None
+  except json.JSONDecodeError as e:
+    raise ValueError(f"{path}: not valid JSON ({e})") from None
+
+
+def model_from_config(config: dict[str, Any]) -> Any:
+  from vot_jax.models import create_model
+
+  return create_model(config["model"], config["preset"], dtype=config["precision"])
+
+
+def load_trained(workdir: str | os.PathLike,
+                 mesh: jax.sharding.Mesh | None = None) -> tuple[Any, Any, dict[str, Any]]:
+  """(model, variables, config) of a finished training run, variables replicated on `mesh`."""
+  config = read_config(workdir)
+  path = os.path.abspath(os.path.join(workdir, VARIABLES_DIR))
+  if not os.path.isdir(path):
+    raise FileNotFoundError(
+        f"{path}: no final variables; the run in {workdir} has not finished training")
+  mesh = parallel.make_mesh() if mesh is None else mesh
+  model = model_from_config(config)
+  from vot_jax.models import abstract_variables
+
+  sharding = parallel.replicated(mesh)
+  target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
+                        abstract_variables(model))
+  with ocp.StandardCheckpointer() as ckpt:
+    variables = ckpt.restore(path, target)
+  return model, variables, config
+
+
+def open_test_split(subset: str, image_size: int, data_dir: str,
+                    manual_dir: str | None) -> Any:
+  return data.open_split(subset, "test", image_size=image_size, data_dir=data_dir,
+                         manual_dir=manual_dir)
+
+
+def evaluate_workdir(workdir: str, subset: str, *, data_dir: str, manual_dir: str | None = None,
+                     batch_size: int | None = None, workers: int = 0,
+                     progress: bool = False) -> dict[str, Any]:
+  """Evaluates a finished run on `subset`'s test split; writes eval/<subset>.{json,npz}."""
+  mesh = parallel.make_mesh()
+  model, variables, config = load_trained(workdir, mesh)
+  batch = batch_size or eval_batch_size(config["batch_size"], mesh)
+  source = open_test_split(subset, model.image_size, data_dir, manual_dir)
+  result = evaluate(model, variables, source, batch, mesh, workers=workers, progress=progress)
+  return save_evaluation(result, os.path.join(workdir, "eval"), subset,
+                         {"subset": subset, "trained_on": config["subset"],
+                          "model": config["model"], "preset": config["preset"]})
+
+
+def eval_batch_size(train_batch: int, mesh: jax.sharding.Mesh) -> int:
+  """The training batch size rounded up to a multiple of the device count."""
+  n = mesh.devices.size
+  return -(-train_batch // n) * n
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(
+      prog="python -m vot_jax.evaluate",
+      description="PE of a trained run (its workdir) on one sub-dataset's test split. Prints "
+      "a JSON line with pe and writes WORKDIR/eval/SUBSET.json and .npz (pred, label, id).")
+  parser.add_argument("--workdir", required=True, help="a finished `python -m vot_jax.train` run")
+  parser.add_argument("--subset", required=True, help="test split of this sub-dataset")
+  parser.add_argument("--data-dir", default=data.default_data_dir(),
+                      help="prepared datasets (default: $TFDS_DATA_DIR or ~/tensorflow_datasets)")
+  parser.add_argument("--manual-dir", default=None,
+                      help="raw recordings, to prepare the subset if it is missing")
+  parser.add_argument("--batch-size", type=int, default=None,
+                      help="global eval batch (default: the training batch, rounded up to a "
+                      "multiple of the device count)")
+  parser.add_argument("--workers", type=int, default=0, help="input worker processes")
+  args = parser.parse_args(argv)
+  parallel.initialize_distributed()
+  try:
+    summary = evaluate_workdir(args.workdir, args.subset, data_dir=args.data_dir,
+                               manual_dir=args.manual_dir, batch_size=args.batch_size,
+                               workers=args.workers, progress=True)
+  except (FileNotFoundError, ValueError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  if jax.process_index() == 0:
+    print(json.dumps(summary, sort_keys=True))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
