@@ -12,6 +12,8 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.parametrize("package, command", [("tfds_cloudgripper", "subsets"),
+                                              ("tfds_cloudgripper", "simulate"),
+                                              ("tfds_cloudgripper", "track"),
                                               ("vot_jax", "demo")])
 def test_help_lists_commands(package, command):
   result = _run(package, "--help")
@@ -33,3 +35,10 @@ def test_subsets_command_prints_the_table():
   rows = result.stdout.strip().splitlines()[1:]
   assert len(rows) == 18
   assert rows[-1].split()[0] == "ball_green_single"
+
+
+@pytest.mark.parametrize("command, option", [("simulate", "--train"), ("track", "--color")])
+def test_commands_forward_to_their_module(command, option):
+  result = _run("tfds_cloudgripper", command, "--help")
+  assert result.returncode == 0, result.stderr
+  assert option in result.stdout

@@ -8,6 +8,8 @@ from tfds_cloudgripper.cli import dispatch
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "subsets": ("tfds_cloudgripper.subsets", "list the 18 sub-datasets and their attributes"),
+    "simulate": ("tfds_cloudgripper.simulate", "write simulated recordings in the released layout"),
+    "track": ("tfds_cloudgripper.track", "colour-track a bottom video into Position lines"),
 }
 
 if __name__ == "__main__":
