@@ -205,10 +205,12 @@ def make_train_step(model: Any, optimizer: optax.GradientTransformation,
 
     (loss, updates), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     deltas, opt_state = optimizer.update(grads, state.opt_state, state.params)
-    new = state.replace(step=state.step + 1, params=optax.apply_updates(state.params, deltas),
+    params = optax.apply_updates(state.params, deltas)
+    new = state.replace(step=state.step + 1, params=params,
                         model_state={**state.model_state, **updates}, opt_state=opt_state)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(p)) for p in jax.tree.leaves(params)]))
     return new, {"loss": loss, "learning_rate": schedule(state.step),
-                 "grad_norm": optax.global_norm(grads)}
+                 "grad_norm": optax.global_norm(grads), "params_finite": finite}
 
   return step
 
@@ -357,12 +359,30 @@ def prepare_workdir(config: TrainConfig) -> None:
     _write_json(path, {"identity": config.identity(), "config": dataclasses.asdict(config)})
 
 
-def _checkpoint_manager(config: TrainConfig) -> ocp.CheckpointManager:
+def checkpoint_manager(directory: str, keep: int) -> ocp.CheckpointManager:
+  """Keeps the latest `keep` checkpoints (items "state" and "data") in `directory`."""
   options = ocp.CheckpointManagerOptions(
-      preservation_policy=ocp.checkpoint_managers.LatestN(config.keep),
+      preservation_policy=ocp.checkpoint_managers.LatestN(keep),
       enable_async_checkpointing=False)
-  return ocp.CheckpointManager(os.path.abspath(os.path.join(config.workdir, "checkpoints")),
-                               options=options, item_names=("state", "data"))
+  return ocp.CheckpointManager(os.path.abspath(directory), options=options,
+                               item_names=("state", "data"))
+
+
+def save_checkpoint(manager: ocp.CheckpointManager, state: TrainState,
+                    data_state: data.DataState) -> None:
+  """Saves `state` and the input position at the state's step (atomic: tmp dir, rename)."""
+  step = int(parallel.to_host(state.step))
+  manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                             data=ocp.args.JsonSave(data_state.to_json())),
+               force=True)
+
+
+def restore_checkpoint(manager: ocp.CheckpointManager, step: int,
+                       target: TrainState) -> tuple[TrainState, data.DataState]:
+  """The state at `step`, laid out as `target` says (any device count), and its input position."""
+  restored = manager.restore(step, args=ocp.args.Composite(
+      state=ocp.args.StandardRestore(target), data=ocp.args.JsonRestore()))
+  return restored["state"], data.DataState.from_json(restored["data"])
 
 
 def _truncate_metrics(path: str, last_step: int) -> None:
@@ -455,15 +475,12 @@ def train(config: TrainConfig) -> dict[str, Any]:
 
   schedule = learning_rate_schedule(config, total_steps)
   optimizer = make_optimizer(config, schedule)
-  manager = _checkpoint_manager(config)
+  manager = checkpoint_manager(os.path.join(workdir, "checkpoints"), config.keep)
   start = manager.latest_step() or 0
   data_state = data.DataState()
   target = abstract_state(model, optimizer, mesh)
   if start:
-    restored = manager.restore(start, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(target), data=ocp.args.JsonRestore()))
-    state = restored["state"]
-    data_state = data.DataState.from_json(restored["data"])
+    state, data_state = restore_checkpoint(manager, start, target)
     expected = data.DataState(start // steps_per_epoch, start % steps_per_epoch)
     if data_state != expected:
       raise ValueError(f"{workdir}: checkpoint {start} is at {data_state}, expected "
@@ -500,16 +517,19 @@ def train(config: TrainConfig) -> dict[str, Any]:
       return
     for s, m in pending:
       loss = float(parallel.to_host(m["loss"]))
-      if not math.isfinite(loss):
+      bad = (f"loss is {loss}" if not math.isfinite(loss) else
+             None if parallel.to_host(m["params_finite"]) else
+             "the update made parameters non-finite")
+      if bad:
         last = ("no checkpoint was saved" if checkpointed is None else
                 f"the last good checkpoint is step {checkpointed} in "
                 f"{os.path.join(workdir, 'checkpoints')} (nothing later was saved)")
         raise NonFiniteLossError(
-            f"loss is {loss} at step {s}: training stopped; {last}. Lower --lr or set "
-            "--grad-clip, then rerun with --overwrite or another --workdir")
+            f"{bad} at step {s}: training stopped; {last}. Lower --lr or set --grad-clip, "
+            "then rerun with --overwrite or another --workdir")
     s, m = pending[-1]
     now = time.time()
-    m = {k: float(parallel.to_host(v)) for k, v in m.items()}
+    m = {k: float(parallel.to_host(v)) for k, v in m.items() if k != "params_finite"}
     record = {"step": s, **m,
               "examples_per_sec": (s - last_log[0]) * config.batch_size / (now - last_log[1]),
               "wall_time": now}
@@ -539,10 +559,8 @@ def train(config: TrainConfig) -> dict[str, Any]:
             flush()
           if step % config.checkpoint_every == 0 or end_of_epoch:
             flush()  # never save a state that came from a non-finite loss
-            ds = data.DataState(step // steps_per_epoch, step % steps_per_epoch)
-            manager.save(step, args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(ds.to_json())),
-                force=True)
+            save_checkpoint(manager, state,
+                            data.DataState(step // steps_per_epoch, step % steps_per_epoch))
             checkpointed = step
         flush()
       manager.wait_until_finished()
