@@ -152,6 +152,7 @@ def test_array_record_build_reads_without_tensorflow(built, raw, tmp_path):
       assert "tensorflow" not in sys.modules, "reading imported tensorflow"
       np.savez({str(out)!r}, **arrays)
       """))
+  assert not (built.data_path / "_frames").exists()  # the spilled frames are gone
   data = dict(np.load(out))
   ids = sorted({k.split("|")[0] for k in data})
   assert len(ids) == N_TRAIN + N_TEST

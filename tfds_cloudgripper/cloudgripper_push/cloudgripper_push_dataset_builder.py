@@ -1,14 +1,21 @@
 """cloudgripper_push: CloudGripper-Push-1K's 18 sub-datasets as TFDS configs.
 
 Reads raw recordings (the release, or tfds_cloudgripper.simulate's output) from
-the manual directory and writes one example per recording. Records are written
-shard by shard in the raw tree's order (tfds.core.ShardBasedBuilder): tfds's
-shuffling writer keeps up to 1 GB of serialized examples of a split in memory
-before it spills to disk (tensorflow_datasets/core/shuffle.py,
-MAX_MEM_BUFFER_SIZE), so peak memory would grow with the number of recordings;
-writing shard by shard keeps at most one shard's examples in memory. Readers
-shuffle: tfds.data_source + grain by global index, tfds.load with
-shuffle_files=True and a shuffle buffer.
+the manual directory and writes one example per recording.
+
+Memory stays flat in the number of recordings:
+* tfds's shuffling writer (GeneratorBasedBuilder) keeps up to 1 GB of a split's
+  serialized examples in memory before it spills to disk
+  (tensorflow_datasets/core/shuffle.py, MAX_MEM_BUFFER_SIZE), so this is a
+  tfds.core.ShardBasedBuilder, which writes shard by shard in the raw tree's
+  order. Readers shuffle: tfds.data_source + grain by global index, tfds.load
+  with shuffle_files=True and a shuffle buffer.
+* ShardBasedBuilder's writer keeps every example of the shard it is writing
+  (an itertools.tee in tfds's ShardWriter.write), so workers write the JPEG
+  frames to files under the incomplete dataset directory and examples name
+  them (tfds.features.Image reads a path when it encodes); only file names and
+  the small arrays stay in memory. A shard's files are deleted once it is written.
+* At most 2 x workers decoded recordings are in flight (decode.DecodePool).
 
 This module must not use `os` or `open` (DatasetBuilderTestCase forbids them
 here); file access goes through epath and the helper modules.
@@ -189,13 +196,21 @@ class Builder(tfds.core.ShardBasedBuilder):
     self._skipped: list[dict[str, str]] = []
     self._found: dict[str, int] = {}
     self._pool: decode.DecodePool | None = None
+    self._shards_started = 0
     try:
       super()._download_and_prepare(dl_manager, download_config)
     finally:
       if self._pool is not None:
         self._pool.close()
         self._pool = None
+      if self._frames_root.exists():
+        self._frames_root.rmtree()
     self._check_and_report()
+
+  @property
+  def _frames_root(self) -> epath.Path:
+    # Inside the incomplete dataset directory: tfds deletes it if the build dies.
+    return self.data_path / "_frames"
 
   def _shard_iterators_per_split(self, dl_manager) -> dict[str, list[Any]]:
     cfg = self.builder_config
@@ -223,14 +238,20 @@ class Builder(tfds.core.ShardBasedBuilder):
   def _generate_shard(self, recordings: list[layout.Recording],
                       spec: decode.DecodeSpec) -> Iterator[tuple[str, dict[str, Any]]]:
     pool = self._pool or decode.DecodePool(1)
-    outcomes = pool.imap(decode.decode_or_skip, [(r, spec) for r in recordings])
-    for rec, (example, skip) in zip(recordings, outcomes, strict=True):
+    self._shards_started += 1
+    shard_dir = self._frames_root / f"{self._shards_started:05d}"
+    shard_dir.mkdir(parents=True)
+    jobs = [(r, spec, str(shard_dir / f"{i:05d}")) for i, r in enumerate(recordings)]
+    for rec, (example, skip) in zip(recordings, pool.imap(decode.decode_or_skip, jobs),
+                                    strict=True):
       if example is None:
         kind, reason = skip
         logging.warning("skipping %s: %s", rec.id, reason)
         self._skipped.append({"id": rec.id, "split": rec.split, "kind": kind, "reason": reason})
         continue
       yield rec.id, example
+    # tfds encoded (read) each example's files before asking for the next one.
+    shard_dir.rmtree()
 
   def _check_and_report(self) -> None:
     """Writes skipped.json; fails the build on an empty split or too many skips."""

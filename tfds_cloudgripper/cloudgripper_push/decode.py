@@ -14,6 +14,7 @@ import collections
 import dataclasses
 import multiprocessing
 from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -154,11 +155,32 @@ def decode_recording(rec: Recording, spec: DecodeSpec) -> dict[str, Any]:
 Outcome = tuple[dict[str, Any] | None, tuple[str, str] | None]
 
 
-def decode_or_skip(job: tuple[Recording, DecodeSpec]) -> Outcome:
-  """Decodes one recording; a recording that must be skipped gives its kind and reason."""
-  rec, spec = job
+def spill_frames(example: dict[str, Any], prefix: str) -> dict[str, Any]:
+  """Writes the example's JPEG frames to `prefix`_<key>_<t>.jpg; the example names the files.
+
+  tfds.features.Image reads a path when it encodes the example, so the
+  builder holds file names, not frames, while tfds writes a shard.
+  """
+  out = dict(example)
+  for key in ("video", "bottom_video"):
+    paths = []
+    for t, data in enumerate(example[key]):
+      path = Path(f"{prefix}_{key}_{t:02d}.jpg")
+      path.write_bytes(data)
+      paths.append(str(path))
+    out[key] = paths
+  return out
+
+
+def decode_or_skip(job: tuple[Recording, DecodeSpec, str | None]) -> Outcome:
+  """Decodes one recording (frames spilled to files at the job's prefix, if it has one).
+
+  A recording that must be skipped gives its kind and reason.
+  """
+  rec, spec, prefix = job
   try:
-    return decode_recording(rec, spec), None
+    example = decode_recording(rec, spec)
+    return (example if prefix is None else spill_frames(example, prefix)), None
   except SkipRecording as e:
     return None, (e.kind, str(e))
   except Exception as e:  # odd input must not stop the build; a systematic bug
