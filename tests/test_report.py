@@ -1,0 +1,92 @@
+"""Tables and plots from evaluation records, checked against hand-computed GPs."""
+
+import numpy as np
+
+from vot_jax import report
+
+
+def _record(variant, train, test, pe, group="scratch", size=None, source=None):
+  return {"variant": variant, "train_group": group, "train_subset": train, "test": test,
+          "pe": pe, "finetune_size": size, "source_subset": source}
+
+
+def _table1_records():
+  records = []
+  for i, subset in enumerate(report.TABLE1_COLUMNS):
+    records.append(_record("maxvit", subset, subset, 10.0 + i))
+    single = subset.split("_", 1)[0] + "_single"
+    if subset != single:
+      records.append(_record("maxvit", single, subset, 100.0 + i))
+  return records
+
+
+def _self_pe(subset):
+  return float(len(subset))  # distinct enough, and one value per subset
+
+
+def _table2_records():
+  records = []
+  for _, _, _, x, y in report.TABLE2_PAIRS:
+    records += [_record("maxvit", x, y, 500.0), _record("maxvit", y, x, 300.0),
+                _record("maxvit", x, x, _self_pe(x)), _record("maxvit", y, y, _self_pe(y))]
+  return records
+
+
+def test_table1_pe_and_gp():
+  pe = report.pe_lookup(_table1_records(), "scratch")
+  cells = report.table1_cells(pe, ["maxvit"])["maxvit"]
+  assert cells["ball_single"] == (10.0, None)  # Single has no GP
+  # ball_double: own PE 11; the Single model on it 101: GP 90.
+  assert cells["ball_double"] == (11.0, 90.0)
+  static = report.TABLE1_COLUMNS.index("icosahedron_quintuple_static")
+  assert cells["icosahedron_quintuple_static"] == (10.0 + static, 90.0)
+
+
+def test_table2_gp_is_cross_minus_partner_scratch():
+  rows = report.table2_cells(report.pe_lookup(_table2_records(), "scratch"), ["maxvit"])
+  # Column X: trained on X tested on Y (500) minus Y on Y; column Y: 300 minus X on X.
+  expected = []
+  for _, _, _, x, y in report.TABLE2_PAIRS:
+    expected += [500.0 - _self_pe(y), 300.0 - _self_pe(x)]
+  assert rows["maxvit"] == expected
+  assert rows["Average"] == rows["maxvit"]
+
+
+def test_missing_cells_are_dashes_and_paper_numbers_are_labelled():
+  text = report.table1_markdown([_record("swin", "ball_single", "ball_single", 7.0)],
+                                "scratch", ["swin"])
+  assert "| VOT-Swin-T | 7/-- | --/-- |" in text
+  assert "The paper (real data, paper preset, Table I)" in text
+  assert "508/--" in text  # the paper's Swin-T Ball Single
+
+
+def test_finetune_curves_include_the_pretrained_start():
+  records = [_record("maxvit", "ball_single", "ball_quintuple", 900.0),
+             _record("maxvit", "ball_quintuple", "ball_quintuple", 700.0, "finetune", 8,
+                     "ball_single"),
+             _record("maxvit", "ball_quintuple", "ball_quintuple", 800.0, "finetune", 4,
+                     "ball_single")]
+  curves = report.finetune_curves(records)
+  assert curves == {"maxvit": {"ball_quintuple": [(0, 900.0), (4, 800.0), (8, 700.0)]}}
+
+
+def test_plots_are_written(tmp_path):
+  records = _table1_records() + [
+      _record("maxvit", "ball_quintuple", "ball_quintuple", 700.0, "finetune", 8, "ball_single")]
+  assert report.plot_fig5(records, tmp_path / "fig5.png").stat().st_size > 1000
+  assert report.plot_gp_heatmap(records, "scratch", ["maxvit"],
+                                tmp_path / "gp.png").stat().st_size > 1000
+  rng = np.random.default_rng(0)
+  examples = [{"bottom_video": rng.integers(0, 255, (25, 120, 160, 3), dtype=np.uint8),
+               "label": (rng.random((12, 16)) > 0.8).astype(np.float32),
+               "pred": rng.random((12, 16)).astype(np.float32), "id": "a/b/video_1.mp4"}]
+  assert report.plot_predictions(examples, tmp_path / "pred.png").stat().st_size > 1000
+  assert report.plot_fig5(records[:3], tmp_path / "none.png") is None
+
+
+def test_simulated_report_says_so():
+  text = report.report_markdown(_table1_records() + _table2_records(), name="smoke", group="scratch",
+                                variants=["maxvit"], reports=["table1", "table2"],
+                                simulated=True)
+  assert text.startswith("# Sweep `smoke`\n\n> **Simulated data.**")
+  assert "### Table I" in text and "### Table II" in text
