@@ -37,7 +37,8 @@ def test_subsets_command_prints_the_table():
   assert rows[-1].split()[0] == "ball_green_single"
 
 
-@pytest.mark.parametrize("command, option", [("simulate", "--train"), ("track", "--color")])
+@pytest.mark.parametrize("command, option", [("simulate", "--train"), ("track", "--color"),
+                                             ("build", "--manual-dir")])
 def test_commands_forward_to_their_module(command, option):
   result = _run("tfds_cloudgripper", command, "--help")
   assert result.returncode == 0, result.stderr

@@ -10,6 +10,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "subsets": ("tfds_cloudgripper.subsets", "list the 18 sub-datasets and their attributes"),
     "simulate": ("tfds_cloudgripper.simulate", "write simulated recordings in the released layout"),
     "track": ("tfds_cloudgripper.track", "colour-track a bottom video into Position lines"),
+    "build": ("tfds_cloudgripper.build", "prepare a sub-dataset's records from raw recordings"),
 }
 
 if __name__ == "__main__":
