@@ -90,8 +90,10 @@ def to_global(local_batch: Any, mesh: Mesh) -> Any:
       lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), local_batch)
 
 
-def to_host(x: jax.Array) -> np.ndarray:
+def to_host(x: jax.Array | np.ndarray) -> np.ndarray:
   """The whole value of a (possibly multi-host) array, on every process."""
+  if not isinstance(x, jax.Array):
+    return np.asarray(x)
   if x.is_fully_addressable:
     return np.asarray(jax.device_get(x))
   if x.is_fully_replicated:

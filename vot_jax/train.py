@@ -138,9 +138,12 @@ class TrainState:
     return {"params": self.params, **self.model_state}
 
 
-def learning_rate_schedule(config: TrainConfig, total_steps: int) -> optax.Schedule:
+def learning_rate_schedule(config: TrainConfig, total_steps: int) -> float | optax.Schedule:
+  """The configured learning rate: a number when constant, else a function of the step."""
   lr = config.learning_rate
   warmup = min(config.warmup_steps, total_steps)
+  if config.schedule == "constant" and warmup == 0:
+    return lr
   if config.schedule == "constant":
     main = optax.constant_schedule(lr)
   else:
@@ -150,49 +153,60 @@ def learning_rate_schedule(config: TrainConfig, total_steps: int) -> optax.Sched
   return optax.join_schedules([optax.linear_schedule(0.0, lr, warmup), main], [warmup])
 
 
-def make_optimizer(config: TrainConfig, schedule: optax.Schedule) -> optax.GradientTransformation:
-  """Adam (AdamW with weight decay), optionally after global-norm clipping."""
-  opt = (optax.adamw(schedule, weight_decay=config.weight_decay) if config.weight_decay
-         else optax.adam(schedule))
-  if config.grad_clip is not None:
-    opt = optax.chain(optax.clip_by_global_norm(config.grad_clip), opt)
+def _adam(learning_rate: Any, weight_decay: float, grad_clip: float | None):
+  opt = (optax.adamw(learning_rate, weight_decay=weight_decay) if weight_decay
+         else optax.adam(learning_rate))
+  if grad_clip is not None:
+    opt = optax.chain(optax.clip_by_global_norm(grad_clip), opt)
   return opt
 
 
-def _init_fn(model: Any, optimizer: optax.GradientTransformation) -> Callable:
-  s = model.image_size
-  video = jnp.zeros((1, 1, s, s, 3), jnp.uint8)  # parameter shapes do not depend on B or T
+def make_optimizer(config: TrainConfig,
+                   learning_rate: float | optax.Schedule) -> optax.GradientTransformation:
+  """Adam (AdamW with weight decay), optionally after global-norm clipping.
 
-  def init(rng, variables):
-    init_rng, rng = jax.random.split(rng)
-    if variables is None:
-      variables = model.init({"params": init_rng}, video)
-    variables = dict(variables)
-    params = variables.pop("params")
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params, model_state=variables,
-                      opt_state=optimizer.init(params), rng=rng)
+  The learning rate lives in the optimizer state (`opt_state.hyperparams`), so the
+  compiled step does not depend on its value, and it is logged from there.
+  """
+  return optax.inject_hyperparams(_adam, static_args=("weight_decay", "grad_clip"))(
+      learning_rate=learning_rate, weight_decay=config.weight_decay,
+      grad_clip=config.grad_clip)
 
-  return init
+
+def _fresh_state(model: Any, optimizer: optax.GradientTransformation, seed: int,
+                 variables: Any, sharding: jax.sharding.Sharding) -> TrainState:
+  init_rng, rng = jax.random.split(jax.random.PRNGKey(seed))
+  if variables is None:
+    s = model.image_size
+    video = jnp.zeros((1, 1, s, s, 3), jnp.uint8)  # parameter shapes do not depend on B or T
+    variables = jax.jit(model.init, out_shardings=sharding)({"params": init_rng}, video)
+  variables = dict(variables)
+  params = variables.pop("params")
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, model_state=variables,
+                    opt_state=optimizer.init(params), rng=rng)
 
 
 def init_state(model: Any, optimizer: optax.GradientTransformation, seed: int,
                mesh: jax.sharding.Mesh, variables: Any | None = None) -> TrainState:
-  """A fresh state, replicated on `mesh`; `variables` (e.g. a pre-trained run's) replace init."""
-  init = _init_fn(model, optimizer)
-  return jax.jit(init, out_shardings=parallel.replicated(mesh))(jax.random.PRNGKey(seed),
-                                                                 variables)
+  """A fresh state, replicated on `mesh`; `variables` (e.g. a pre-trained run's) replace init.
+
+  Only the model's init is compiled (it depends on the model alone); the optimizer
+  state is made eagerly, so no compiled program depends on the learning rate.
+  """
+  replicated = parallel.replicated(mesh)
+  return jax.device_put(_fresh_state(model, optimizer, seed, variables, replicated), replicated)
 
 
 def abstract_state(model: Any, optimizer: optax.GradientTransformation,
                    mesh: jax.sharding.Mesh) -> TrainState:
   """Shapes, dtypes and (replicated) shardings of the state, without computing it."""
-  shapes = jax.eval_shape(_init_fn(model, optimizer), jax.random.PRNGKey(0), None)
   sharding = parallel.replicated(mesh)
+  shapes = jax.eval_shape(lambda: _fresh_state(model, optimizer, 0, None, sharding))
   return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
 
 
-def make_train_step(model: Any, optimizer: optax.GradientTransformation,
-                    schedule: optax.Schedule) -> Callable[[TrainState, dict], tuple]:
+def make_train_step(model: Any,
+                    optimizer: optax.GradientTransformation) -> Callable[[TrainState, dict], tuple]:
   """(state, batch) -> (state, metrics); loss = PE of the batch (MSE on the 255 scale)."""
 
   def step(state: TrainState, batch: dict[str, jax.Array]):
@@ -209,7 +223,7 @@ def make_train_step(model: Any, optimizer: optax.GradientTransformation,
     new = state.replace(step=state.step + 1, params=params,
                         model_state={**state.model_state, **updates}, opt_state=opt_state)
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(p)) for p in jax.tree.leaves(params)]))
-    return new, {"loss": loss, "learning_rate": schedule(state.step),
+    return new, {"loss": loss, "learning_rate": opt_state.hyperparams["learning_rate"],
                  "grad_norm": optax.global_norm(grads), "params_finite": finite}
 
   return step
@@ -479,6 +493,11 @@ def train(config: TrainConfig) -> dict[str, Any]:
   start = manager.latest_step() or 0
   data_state = data.DataState()
   target = abstract_state(model, optimizer, mesh)
+  if start == total_steps:
+    done = _finished_result(workdir, total_steps)
+    if done is not None:
+      manager.close()
+      return done
   if start:
     state, data_state = restore_checkpoint(manager, start, target)
     expected = data.DataState(start // steps_per_epoch, start % steps_per_epoch)
@@ -488,10 +507,6 @@ def train(config: TrainConfig) -> dict[str, Any]:
     if start > total_steps:
       raise ValueError(f"{workdir}: checkpoint at step {start} is past this run's "
                        f"{total_steps} steps (epochs={config.epochs})")
-    done = _finished_result(workdir, total_steps)
-    if done is not None:
-      manager.close()
-      return done
   else:
     init_variables = (_load_init_variables(config.init_from, model) if config.init_from
                       else None)
@@ -503,7 +518,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
   if primary:
     _truncate_metrics(metrics_path, start)
     writer = EventWriter(os.path.join(workdir, "tensorboard"))
-  step_fn = jit_train_step(make_train_step(model, optimizer, schedule), target, mesh)
+  step_fn = jit_train_step(make_train_step(model, optimizer), target, mesh)
 
   progress = _Progress(config.progress, total_steps, start, config.batch_size)
   pending: list[tuple[int, dict[str, jax.Array]]] = []

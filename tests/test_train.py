@@ -1,0 +1,264 @@
+"""Training: config, schedule, hashing, event files, the CLI end to end, and its faults.
+
+The end-to-end tests run `python -m vot_jax.train` in subprocesses (tiny Swin, 64 px
+frames, 16 training videos) sharing one persistent compilation cache, so only
+the first run pays for compiling.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from tfds_cloudgripper.simulate import simulate_dataset
+from tfds_cloudgripper.subsets import get_subset
+from vot_jax import train
+
+RUN = ["--model", "swin", "--preset", "tiny", "--subset", "ball_single", "--epochs", "2",
+       "--batch-size", "4", "--checkpoint-every", "2", "--log-every", "1", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+  """Raw recordings (16 train, 5 test), a data dir, a compilation cache, subprocess env."""
+  base = tmp_path_factory.getbasetemp()
+  raw = tmp_path_factory.mktemp("raw")
+  simulate_dataset(raw, [get_subset("ball_single")], n_train=16, n_test=5, seed=0,
+                   top_size=(64, 36), bottom_size=(160, 120), progress=False)
+  proc_env = dict(os.environ, JAX_PLATFORMS="cpu",
+                  JAX_COMPILATION_CACHE_DIR=str(base / "jax_cache"),
+                  JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+  proc_env.pop("XLA_FLAGS", None)
+  return {"raw": raw, "data": tmp_path_factory.mktemp("prepared"), "env": proc_env}
+
+
+def _args(env, workdir, *extra) -> list[str]:
+  return [sys.executable, "-m", "vot_jax.train", *RUN, "--manual-dir", str(env["raw"]),
+          "--data-dir", str(env["data"]), "--workdir", str(workdir), *extra]
+
+
+def _run(env, workdir, *extra, xla_devices: int | None = None) -> subprocess.CompletedProcess:
+  proc_env = dict(env["env"])
+  if xla_devices:
+    proc_env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={xla_devices}"
+  return subprocess.run(_args(env, workdir, *extra), env=proc_env, capture_output=True,
+                        text=True, timeout=600)
+
+
+def _result(proc: subprocess.CompletedProcess) -> dict:
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_config_is_validated_and_defaults_follow_the_paper(tmp_path):
+  assert train.TrainConfig(workdir="w", model="maxvit").learning_rate == 1e-4
+  assert train.TrainConfig(workdir="w", model="maxvit2").learning_rate == 1e-4
+  assert train.TrainConfig(workdir="w", model="swin").learning_rate == 1e-5
+  assert train.TrainConfig(workdir="w", model="swin", lr=3e-4).learning_rate == 3e-4
+  for bad, match in [({"model": "vit"}, "model must be"), ({"batch_size": 0}, "batch_size"),
+                     ({"precision": "fp16"}, "precision"), ({"subset": "ball"}, "unknown subset")]:
+    with pytest.raises(ValueError, match=match):
+      train.TrainConfig(workdir="w", **bad)
+  a = train.TrainConfig(workdir="w1", workers=0, epochs=3)
+  b = train.TrainConfig(workdir="w2", workers=4, epochs=9)  # operational differences only
+  assert a.identity() == b.identity()
+  cos = [train.TrainConfig(workdir="w", schedule="cosine", epochs=e).identity() for e in (3, 9)]
+  assert cos[0] != cos[1]  # the cosine schedule's length depends on the epochs
+
+
+def test_learning_rate_schedules():
+  assert train.learning_rate_schedule(train.TrainConfig(workdir="w", model="swin"), 100) == 1e-5
+  cfg = train.TrainConfig(workdir="w", model="swin", lr=1e-3, warmup_steps=10)
+  lr = train.learning_rate_schedule(cfg, 100)
+  assert float(lr(0)) == 0.0
+  np.testing.assert_allclose(float(lr(5)), 5e-4, rtol=1e-6)
+  np.testing.assert_allclose([float(lr(10)), float(lr(99))], [1e-3, 1e-3], rtol=1e-6)
+  cos = train.learning_rate_schedule(
+      train.TrainConfig(workdir="w", lr=1e-3, schedule="cosine"), 100)
+  np.testing.assert_allclose([float(cos(0)), float(cos(50)), float(cos(100))],
+                             [1e-3, 5e-4, 0.0], atol=1e-9)
+
+
+def test_params_sha256_depends_on_values_and_names_not_on_insertion_order():
+  a = {"x": np.ones(3, np.float32), "y": {"k": np.zeros((2, 2), np.float32)}}
+  b = {"y": {"k": np.zeros((2, 2), np.float32)}, "x": np.ones(3, np.float32)}
+  assert train.params_sha256(a) == train.params_sha256(b)
+  c = {"x": np.ones(3, np.float32), "y": {"k": np.full((2, 2), 1e-30, np.float32)}}
+  assert train.params_sha256(a) != train.params_sha256(c)
+  d = {"z": np.ones(3, np.float32), "y": {"k": np.zeros((2, 2), np.float32)}}
+  assert train.params_sha256(a) != train.params_sha256(d)
+
+
+def test_event_file_reads_back_in_tensorboard_format(tmp_path):
+  w = train.EventWriter(str(tmp_path))
+  w.scalars(3, {"loss": 1.5, "learning_rate": 1e-4})
+  w.scalars(7, {"loss": 0.25})
+  w.close()
+  assert train.crc32c(b"123456789") == 0xE3069283  # the CRC-32C check value
+  reader = textwrap.dedent(f"""
+      import json
+      import tensorflow as tf
+      out = []
+      for e in tf.compat.v1.train.summary_iterator({w.path!r}):
+        out.append([e.step, e.file_version, {{v.tag: v.simple_value for v in e.summary.value}}])
+      print(json.dumps(out))
+  """)
+  pytest.importorskip("tensorflow")
+  proc = subprocess.run([sys.executable, "-c", reader], capture_output=True, text=True,
+                        timeout=300, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  events = json.loads(proc.stdout.strip().splitlines()[-1])
+  assert events[0][1] == "brain.Event:2"
+  assert [e[0] for e in events[1:]] == [3, 7]
+  assert events[1][2] == pytest.approx({"loss": 1.5, "learning_rate": 1e-4})
+  assert events[2][2] == {"loss": 0.25}
+
+
+def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(env, tmp_path):
+  whole = _result(_run(env, tmp_path / "whole"))  # also builds the data from --manual-dir
+  assert whole["steps"] == 8 and whole["devices"] == jax.device_count()
+  assert whole["pe"] > 0 and whole["num_test_videos"] == 5
+
+  # The workdir: config, one metric line per step, event files, checkpoints, eval, result.
+  w = tmp_path / "whole"
+  lines = [json.loads(x) for x in (w / "metrics.jsonl").read_text().splitlines()]
+  assert [x["step"] for x in lines] == list(range(1, 9))
+  assert {"loss", "learning_rate", "examples_per_sec", "wall_time"} <= set(lines[0])
+  assert list((w / "tensorboard").glob("events.out.tfevents.*"))
+  assert sorted(int(p.name) for p in (w / "checkpoints").iterdir() if p.name.isdigit()) == [4, 6, 8]
+  assert json.loads((w / "eval" / "ball_single.json").read_text())["pe"] == whole["pe"]
+  assert json.loads((w / "result.json").read_text()) == whole
+
+  # Kill -9 right after the first checkpoint is written, then rerun the same command.
+  cut = tmp_path / "cut"
+  proc = subprocess.Popen(_args(env, cut), env=env["env"], stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+  deadline = time.time() + 300
+  while not (cut / "checkpoints" / "2").is_dir() and proc.poll() is None:
+    assert time.time() < deadline
+    time.sleep(0.05)
+  os.kill(proc.pid, signal.SIGKILL)
+  proc.wait()
+  assert not (cut / "result.json").exists()
+  resumed = _result(_run(env, cut))
+  assert resumed["params_sha256"] == whole["params_sha256"]
+  assert resumed["pe"] == whole["pe"]
+  steps = [json.loads(x)["step"] for x in (cut / "metrics.jsonl").read_text().splitlines()]
+  assert steps == list(range(1, 9))  # nothing lost, nothing logged twice
+
+  # The finished run again: nothing to do, same result. Another run here: refused.
+  args = train.build_parser().parse_args(_args(env, cut)[3:])
+  assert train.train(train.TrainConfig(**vars(args))) == resumed
+  with pytest.raises(train.WorkdirMismatchError, match=r"holds another run.*lr: workdir has"):
+    train.train(train.TrainConfig(**dict(vars(args), lr=1e-3)))
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(env, tmp_path):
+  # Adam's first update moves every weight by about lr = 1e30: still finite, so step 1 is
+  # saved; step 2's loss overflows.
+  w = tmp_path / "diverge"
+  proc = _run(env, w, "--lr", "1e30", "--checkpoint-every", "1")
+  assert proc.returncode == 1
+  assert "loss is nan at step 2: training stopped" in proc.stderr
+  assert "the last good checkpoint is step 1" in proc.stderr
+  saved = sorted(int(p.name) for p in (w / "checkpoints").iterdir() if p.name.isdigit())
+  assert saved == [1]
+  assert not (w / "result.json").exists()
+
+
+_EIGHT_VS_ONE = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    from vot_jax import data, parallel, train
+    from vot_jax.models import create_model
+
+    cfg = train.TrainConfig(workdir="unused", model="swin", preset="tiny", lr=1e-3)
+    # Smaller than tiny (one stage, 32 px), to compile quickly; the step is the same code.
+    model = create_model("swin", "tiny", image_size=32, depths=(2,), heads=(1,),
+                         downscaling=(4,), temporal_depth=1)
+    opt = train.make_optimizer(cfg, train.learning_rate_schedule(cfg, 10))
+    rng = np.random.default_rng(0)
+    batch = {"video": rng.integers(0, 256, (8, 25, 32, 32, 3), dtype=np.uint8),
+             "label": (rng.random((8, 12, 16)) < 0.2).astype(np.float32)}
+    out = {}
+    for n in (8, 1):
+      mesh = parallel.make_mesh(jax.devices()[:n])
+      state = train.init_state(model, opt, 0, mesh)
+      before = jax.tree.map(parallel.to_host, state.params)
+      step = train.jit_train_step(train.make_train_step(model, opt), state, mesh)
+      new, metrics = step(state, parallel.to_global(batch, mesh))
+      out[n] = (new, {k: float(v) for k, v in metrics.items()}, before)
+    leaves = lambda t: jax.tree.leaves(jax.tree.map(parallel.to_host, t))
+    diff = max(float(np.abs(a - b).max()) for a, b in zip(leaves(out[8][0].params),
+                                                         leaves(out[1][0].params)))
+    update = max(float(np.abs(a - b).max()) for a, b in zip(leaves(out[8][0].params),
+                                                           leaves(out[8][2])))
+    # A checkpoint written from 8 devices, restored onto 1.
+    manager = train.checkpoint_manager(sys.argv[1], keep=1)
+    train.save_checkpoint(manager, out[8][0], data.DataState(0, 1))
+    mesh1 = parallel.make_mesh(jax.devices()[:1])
+    restored, ds = train.restore_checkpoint(manager, 1, train.abstract_state(model, opt, mesh1))
+    manager.close()
+    same = all(np.array_equal(a, b) for a, b in zip(leaves(restored), leaves(out[8][0])))
+    print(json.dumps({"devices": jax.device_count(), "diff": diff, "update": update,
+                      "loss8": out[8][1]["loss"], "loss1": out[1][1]["loss"],
+                      "restored_equal": same, "data_state": ds.to_json(),
+                      "restored_devices": len(jax.tree.leaves(restored)[0].sharding.device_set)}))
+""")
+
+
+def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(env, tmp_path):
+  proc = subprocess.run(
+      [sys.executable, "-c", _EIGHT_VS_ONE, str(tmp_path / "ckpt")], capture_output=True,
+      text=True, timeout=600,
+      env=dict(env["env"], XLA_FLAGS="--xla_force_host_platform_device_count=8"))
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  r = json.loads(proc.stdout.strip().splitlines()[-1])
+  assert r["devices"] == 8
+  assert r["update"] > 5e-4  # the step moved the parameters (Adam, lr 1e-3) ...
+  assert r["diff"] < 1e-5  # ... by the same amount on 8 devices and on 1
+  assert r["loss8"] == pytest.approx(r["loss1"], rel=1e-5)
+  assert r["restored_equal"] and r["restored_devices"] == 1
+  assert r["data_state"] == {"epoch": 0, "batch": 1}
+
+
+@pytest.mark.slow
+def test_resume_on_another_device_count_and_two_processes(env, tmp_path):
+  """8 devices for epoch 1, then 1 device for epoch 2, ends near an uninterrupted run;
+  two processes with two devices each train like one process."""
+  ref = _result(_run(env, tmp_path / "ref", "--batch-size", "8", "--epochs", "2"))
+  w = tmp_path / "moved"
+  first = _result(_run(env, w, "--batch-size", "8", "--epochs", "1", xla_devices=8))
+  assert first["devices"] == 8 and first["steps"] == 2
+  second = _result(_run(env, w, "--batch-size", "8", "--epochs", "2"))
+  assert second["devices"] == 1 and second["steps"] == 4
+  assert second["pe"] == pytest.approx(ref["pe"], rel=1e-4)
+
+  import socket
+
+  with socket.socket() as s:
+    s.bind(("localhost", 0))
+    port = s.getsockname()[1]
+  procs = []
+  for pid in range(2):
+    penv = dict(env["env"], JAX_COORDINATOR_ADDRESS=f"localhost:{port}", JAX_NUM_PROCESSES="2",
+                JAX_PROCESS_ID=str(pid), XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    procs.append(subprocess.Popen(
+        _args(env, tmp_path / "multi", "--batch-size", "8"), env=penv, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+  outs = [p.communicate(timeout=900) for p in procs]
+  assert all(p.returncode == 0 for p in procs), outs[0][1][-3000:] + outs[1][1][-3000:]
+  multi = json.loads(outs[0][0].strip().splitlines()[-1])
+  assert multi["processes"] == 2 and multi["devices"] == 4 and multi["steps"] == 4
+  assert multi["pe"] == pytest.approx(ref["pe"], rel=1e-4)
+  assert Path(tmp_path / "multi" / "result.json").exists()
