@@ -236,11 +236,14 @@ def prepare(subset: str, *, image_size: int, data_dir: str,
 
 
 def open_split(subset: str, split: str, *, image_size: int, data_dir: str,
-               manual_dir: str | None = None) -> Any:
-  """A random-access source of `subset`'s `split` (building it first if missing)."""
+               manual_dir: str | None = None, decode_bottom_video: bool = False) -> Any:
+  """A random-access source of `subset`'s `split` (building it first if missing).
+
+  The bottom-camera preview stays JPEG bytes unless asked for (plots want it;
+  training never looks at it)."""
   prepare(subset, image_size=image_size, data_dir=data_dir, manual_dir=manual_dir)
-  return _builder(subset, image_size, data_dir).as_data_source(
-      split, decoders={"bottom_video": _KeepEncoded()})
+  decoders = None if decode_bottom_video else {"bottom_video": _KeepEncoded()}
+  return _builder(subset, image_size, data_dir).as_data_source(split, decoders=decoders)
 
 
 def default_data_dir() -> str:

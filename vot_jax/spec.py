@@ -49,7 +49,6 @@ class DataSpec:
   data_dir: str
   manual_dir: str | None  # real recordings; None when simulated
   simulate: SimulateSpec | None
-  image_size: int | None  # None: the preset's own input size
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,8 +226,7 @@ def _size(value: Any, where: str) -> tuple[int, int]:
 
 def _data(raw: Any, base: Path) -> DataSpec:
   raw = _require(raw, "data")
-  _check_keys(raw, "data", ("builder", "data_dir", "manual_dir", "simulate", "image_size"),
-              ("data_dir",))
+  _check_keys(raw, "data", ("builder", "data_dir", "manual_dir", "simulate"), ("data_dir",))
   if raw.get("builder", "cloudgripper_push") != "cloudgripper_push":
     raise SpecError(f"data.builder: {raw['builder']!r} is not allowed; expected cloudgripper_push")
   if ("manual_dir" in raw) == ("simulate" in raw):
@@ -247,10 +245,6 @@ def _data(raw: Any, base: Path) -> DataSpec:
         top_size=_size(sim.get("top_size", [1280, 720]), "data.simulate.top_size"),
         bottom_size=_size(sim.get("bottom_size", [640, 480]), "data.simulate.bottom_size"),
         workers=_int(sim.get("workers", 1), "data.simulate.workers", 1))
-  image_size = raw.get("image_size")
-  if image_size is not None:
-    image_size = _int(image_size, "data.image_size", 8)
-
   def path(key: str) -> str:
     if not isinstance(raw[key], str) or not raw[key]:
       raise SpecError(f"data.{key}: expected a path")
@@ -259,7 +253,7 @@ def _data(raw: Any, base: Path) -> DataSpec:
 
   return DataSpec(data_dir=path("data_dir"),
                   manual_dir=path("manual_dir") if "manual_dir" in raw else None,
-                  simulate=simulate, image_size=image_size)
+                  simulate=simulate)
 
 
 def _models(raw: Any) -> tuple[dict[str, float], str]:
