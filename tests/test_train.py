@@ -24,8 +24,23 @@ from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import get_subset
 from vot_jax import train
 
-RUN = ["--model", "swin", "--preset", "tiny", "--subset", "ball_single", "--epochs", "2",
-       "--batch-size", "4", "--checkpoint-every", "2", "--log-every", "1", "--no-progress"]
+RUN = [
+  "--model",
+  "swin",
+  "--preset",
+  "tiny",
+  "--subset",
+  "ball_single",
+  "--epochs",
+  "2",
+  "--batch-size",
+  "4",
+  "--checkpoint-every",
+  "2",
+  "--log-every",
+  "1",
+  "--no-progress",
+]
 
 
 @pytest.fixture(scope="module")
@@ -33,26 +48,49 @@ def env(tmp_path_factory):
   """Raw recordings (16 train, 5 test), a data dir, a compilation cache, subprocess env."""
   base = tmp_path_factory.getbasetemp()
   raw = tmp_path_factory.mktemp("raw")
-  simulate_dataset(raw, [get_subset("ball_single")], n_train=16, n_test=5, seed=0,
-                   top_size=(64, 36), bottom_size=(160, 120), progress=False)
-  proc_env = dict(os.environ, JAX_PLATFORMS="cpu",
-                  JAX_COMPILATION_CACHE_DIR=str(base / "jax_cache"),
-                  JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+  simulate_dataset(
+    raw,
+    [get_subset("ball_single")],
+    n_train=16,
+    n_test=5,
+    seed=0,
+    top_size=(64, 36),
+    bottom_size=(160, 120),
+    progress=False,
+  )
+  proc_env = dict(
+    os.environ,
+    JAX_PLATFORMS="cpu",
+    JAX_COMPILATION_CACHE_DIR=str(base / "jax_cache"),
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+  )
   proc_env.pop("XLA_FLAGS", None)
   return {"raw": raw, "data": tmp_path_factory.mktemp("prepared"), "env": proc_env}
 
 
 def _args(env, workdir, *extra) -> list[str]:
-  return [sys.executable, "-m", "vot_jax.train", *RUN, "--manual-dir", str(env["raw"]),
-          "--data-dir", str(env["data"]), "--workdir", str(workdir), *extra]
+  return [
+    sys.executable,
+    "-m",
+    "vot_jax.train",
+    *RUN,
+    "--manual-dir",
+    str(env["raw"]),
+    "--data-dir",
+    str(env["data"]),
+    "--workdir",
+    str(workdir),
+    *extra,
+  ]
 
 
 def _run(env, workdir, *extra, xla_devices: int | None = None) -> subprocess.CompletedProcess:
   proc_env = dict(env["env"])
   if xla_devices:
     proc_env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={xla_devices}"
-  return subprocess.run(_args(env, workdir, *extra), env=proc_env, capture_output=True,
-                        text=True, timeout=600)
+  return subprocess.run(
+    _args(env, workdir, *extra), env=proc_env, capture_output=True, text=True, timeout=600
+  )
 
 
 def _result(proc: subprocess.CompletedProcess) -> dict:
@@ -65,8 +103,12 @@ def test_config_is_validated_and_defaults_follow_the_paper(tmp_path):
   assert train.TrainConfig(workdir="w", model="maxvit2").learning_rate == 1e-4
   assert train.TrainConfig(workdir="w", model="swin").learning_rate == 1e-5
   assert train.TrainConfig(workdir="w", model="swin", lr=3e-4).learning_rate == 3e-4
-  for bad, match in [({"model": "vit"}, "model must be"), ({"batch_size": 0}, "batch_size"),
-                     ({"precision": "fp16"}, "precision"), ({"subset": "ball"}, "unknown subset")]:
+  for bad, match in [
+    ({"model": "vit"}, "model must be"),
+    ({"batch_size": 0}, "batch_size"),
+    ({"precision": "fp16"}, "precision"),
+    ({"subset": "ball"}, "unknown subset"),
+  ]:
     with pytest.raises(ValueError, match=match):
       train.TrainConfig(workdir="w", **bad)
   a = train.TrainConfig(workdir="w1", workers=0, epochs=3)
@@ -84,9 +126,11 @@ def test_learning_rate_schedules():
   np.testing.assert_allclose(float(lr(5)), 5e-4, rtol=1e-6)
   np.testing.assert_allclose([float(lr(10)), float(lr(99))], [1e-3, 1e-3], rtol=1e-6)
   cos = train.learning_rate_schedule(
-      train.TrainConfig(workdir="w", lr=1e-3, schedule="cosine"), 100)
-  np.testing.assert_allclose([float(cos(0)), float(cos(50)), float(cos(100))],
-                             [1e-3, 5e-4, 0.0], atol=1e-9)
+    train.TrainConfig(workdir="w", lr=1e-3, schedule="cosine"), 100
+  )
+  np.testing.assert_allclose(
+    [float(cos(0)), float(cos(50)), float(cos(100))], [1e-3, 5e-4, 0.0], atol=1e-9
+  )
 
 
 def test_params_sha256_depends_on_values_and_names_not_on_insertion_order():
@@ -114,8 +158,13 @@ def test_event_file_reads_back_in_tensorboard_format(tmp_path):
       print(json.dumps(out))
   """)
   pytest.importorskip("tensorflow")
-  proc = subprocess.run([sys.executable, "-c", reader], capture_output=True, text=True,
-                        timeout=300, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+  proc = subprocess.run(
+    [sys.executable, "-c", reader],
+    capture_output=True,
+    text=True,
+    timeout=300,
+    env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"),
+  )
   assert proc.returncode == 0, proc.stderr[-2000:]
   events = json.loads(proc.stdout.strip().splitlines()[-1])
   assert events[0][1] == "brain.Event:2"
@@ -124,13 +173,19 @@ def test_event_file_reads_back_in_tensorboard_format(tmp_path):
   assert events[2][2] == {"loss": 0.25}
 
 
-def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(env, tmp_path):
-  whole = _result(_run(env, tmp_path / "whole"))  # also builds the data from --manual-dir
+@pytest.fixture(scope="module")
+def whole(env, tmp_path_factory):
+  """An uninterrupted run: (workdir, result)."""
+  w = tmp_path_factory.mktemp("whole")
+  return w, _result(_run(env, w))  # also builds the data from --manual-dir
+
+
+def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(env, whole, tmp_path):
+  w, whole = whole
   assert whole["steps"] == 8 and whole["devices"] == jax.device_count()
   assert whole["pe"] > 0 and whole["num_test_videos"] == 5
 
   # The workdir: config, one metric line per step, event files, checkpoints, eval, result.
-  w = tmp_path / "whole"
   lines = [json.loads(x) for x in (w / "metrics.jsonl").read_text().splitlines()]
   assert [x["step"] for x in lines] == list(range(1, 9))
   assert {"loss", "learning_rate", "examples_per_sec", "wall_time"} <= set(lines[0])
@@ -141,8 +196,9 @@ def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(env, tmp_p
 
   # Kill -9 right after the first checkpoint is written, then rerun the same command.
   cut = tmp_path / "cut"
-  proc = subprocess.Popen(_args(env, cut), env=env["env"], stdout=subprocess.DEVNULL,
-                          stderr=subprocess.DEVNULL)
+  proc = subprocess.Popen(
+    _args(env, cut), env=env["env"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+  )
   deadline = time.time() + 300
   while not (cut / "checkpoints" / "2").is_dir() and proc.poll() is None:
     assert time.time() < deadline
@@ -161,6 +217,26 @@ def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(env, tmp_p
   assert train.train(train.TrainConfig(**vars(args))) == resumed
   with pytest.raises(train.WorkdirMismatchError, match=r"holds another run.*lr: workdir has"):
     train.train(train.TrainConfig(**dict(vars(args), lr=1e-3)))
+
+
+def test_init_from_starts_from_another_runs_final_variables(env, whole, tmp_path):
+  from vot_jax import evaluate
+  from vot_jax.models import create_model
+
+  w, result = whole
+  loaded = train._load_init_variables(str(w), create_model("swin", "tiny"))
+  assert train.params_sha256(loaded) == result["variables_sha256"]
+  with pytest.raises(ValueError, match="does not match"):
+    train._load_init_variables(str(w), create_model("maxvit", "tiny"))
+  # A fine-tuning run whose steps barely move (lr 1e-20) ends where the other run ended;
+  # from a fresh init it would be ~1e-4 away (8 steps of Adam at 1e-5).
+  tuned = tmp_path / "tuned"
+  _result(_run(env, tuned, "--init-from", str(w), "--epochs", "1", "--lr", "1e-20"))
+  before = evaluate.load_trained(w)[1]
+  after = evaluate.load_trained(tuned)[1]
+  for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-7, rtol=0)
+  assert json.loads((tuned / "config.json").read_text())["config"]["init_from"] == str(w)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(env, tmp_path):
@@ -190,10 +266,11 @@ _EIGHT_VS_ONE = textwrap.dedent("""
     rng = np.random.default_rng(0)
     batch = {"video": rng.integers(0, 256, (8, 25, 32, 32, 3), dtype=np.uint8),
              "label": (rng.random((8, 12, 16)) < 0.2).astype(np.float32)}
+    meshes = {n: parallel.make_mesh(jax.devices()[:n]) for n in (8, 1)}
+    init = jax.device_get(train.init_state(model, opt, 0, meshes[1]))  # compile init once
     out = {}
-    for n in (8, 1):
-      mesh = parallel.make_mesh(jax.devices()[:n])
-      state = train.init_state(model, opt, 0, mesh)
+    for n, mesh in meshes.items():
+      state = jax.device_put(init, parallel.replicated(mesh))
       before = jax.tree.map(parallel.to_host, state.params)
       step = train.jit_train_step(train.make_train_step(model, opt), state, mesh)
       new, metrics = step(state, parallel.to_global(batch, mesh))
@@ -219,9 +296,12 @@ _EIGHT_VS_ONE = textwrap.dedent("""
 
 def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(env, tmp_path):
   proc = subprocess.run(
-      [sys.executable, "-c", _EIGHT_VS_ONE, str(tmp_path / "ckpt")], capture_output=True,
-      text=True, timeout=600,
-      env=dict(env["env"], XLA_FLAGS="--xla_force_host_platform_device_count=8"))
+    [sys.executable, "-c", _EIGHT_VS_ONE, str(tmp_path / "ckpt")],
+    capture_output=True,
+    text=True,
+    timeout=600,
+    env=dict(env["env"], XLA_FLAGS="--xla_force_host_platform_device_count=8"),
+  )
   assert proc.returncode == 0, proc.stderr[-3000:]
   r = json.loads(proc.stdout.strip().splitlines()[-1])
   assert r["devices"] == 8
@@ -251,11 +331,22 @@ def test_resume_on_another_device_count_and_two_processes(env, tmp_path):
     port = s.getsockname()[1]
   procs = []
   for pid in range(2):
-    penv = dict(env["env"], JAX_COORDINATOR_ADDRESS=f"localhost:{port}", JAX_NUM_PROCESSES="2",
-                JAX_PROCESS_ID=str(pid), XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    procs.append(subprocess.Popen(
-        _args(env, tmp_path / "multi", "--batch-size", "8"), env=penv, text=True,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+    penv = dict(
+      env["env"],
+      JAX_COORDINATOR_ADDRESS=f"localhost:{port}",
+      JAX_NUM_PROCESSES="2",
+      JAX_PROCESS_ID=str(pid),
+      XLA_FLAGS="--xla_force_host_platform_device_count=2",
+    )
+    procs.append(
+      subprocess.Popen(
+        _args(env, tmp_path / "multi", "--batch-size", "8"),
+        env=penv,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+      )
+    )
   outs = [p.communicate(timeout=900) for p in procs]
   assert all(p.returncode == 0 for p in procs), outs[0][1][-3000:] + outs[1][1][-3000:]
   multi = json.loads(outs[0][0].strip().splitlines()[-1])

@@ -133,14 +133,21 @@ def _write_json(path: str, obj: Any) -> None:
 
 
 def read_config(workdir: str | os.PathLike) -> dict[str, Any]:
+  """The training configuration saved in a workdir's config.json."""
   path = os.path.join(workdir, "config.json")
   try:
     with open(path) as f:
-      return json.load(f)
+      saved = json.load(f)
   except FileNotFoundError:
     raise FileNotFoundError(f"{path}: no such file; is {workdir} a training workdir?") from None
   except json.JSONDecodeError as e:
     raise ValueError(f"{path}: not valid JSON ({e})") from None
+  config = saved.get("config") if isinstance(saved, dict) else None
+  missing = [k for k in ("model", "preset", "precision", "subset", "batch_size")
+             if not isinstance(config, dict) or k not in config]
+  if missing:
+    raise ValueError(f"{path}: not a vot_jax.train config (missing {', '.join(missing)})")
+  return config
 
 
 def model_from_config(config: dict[str, Any]) -> Any:
