@@ -26,7 +26,11 @@ def dataset(tmp_path_factory):
 
 
 def _stream(source, **kw) -> list[dict[str, np.ndarray]]:
-  return list(data.train_batches(source, **kw))
+  it = data.train_batches(source, **kw)
+  try:
+    return list(it)
+  finally:
+    it.close()
 
 
 def test_epoch_order_is_a_seeded_permutation_per_epoch():

@@ -159,7 +159,7 @@ def test_unfinished_or_missing_workdir_is_a_clear_error(tmp_path, capsys):
   assert evaluate.main(["--workdir", str(tmp_path), "--subset", "ball_single"]) == 2
   assert "config.json: no such file" in capsys.readouterr().err
   (tmp_path / "config.json").write_text(json.dumps({"model": "swin"}))
-  with pytest.raises(ValueError, match="not a vot_jax.train config"):
+  with pytest.raises(ValueError, match=r"not a vot_jax\.train config"):
     evaluate.load_trained(tmp_path)
   config = {
     "model": "swin",

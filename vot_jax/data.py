@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Iterator
 from typing import Any
 
 import grain
@@ -142,19 +141,19 @@ class TrainSource(grain.sources.RandomAccessDataSource):
 
 
 def _batches(source: grain.sources.RandomAccessDataSource, local_batch: int, start: int,
-             workers: int, drop_remainder: bool) -> Iterator[dict[str, np.ndarray]]:
+             workers: int, drop_remainder: bool) -> grain.DatasetIterator:
   ds = grain.MapDataset.source(source).batch(local_batch, drop_remainder=drop_remainder)
   ds = ds.slice(slice(start, None))
   # Elements here are whole batches: threads read batches in parallel, two ahead.
   it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=2))
   if workers > 0:
     it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers))
-  return iter(it_ds)
+  return iter(it_ds)  # close() it when done: it owns threads and worker processes
 
 
 def train_batches(source: Any, *, global_batch: int, epochs: int, seed: int, start: DataState,
                   max_examples: int | None = None, workers: int = 0, process_index: int = 0,
-                  process_count: int = 1) -> Iterator[dict[str, np.ndarray]]:
+                  process_count: int = 1) -> grain.DatasetIterator:
   """This process's training batches from `start` to the end of the last epoch.
 
   `max_examples` keeps the first N examples in record order (the prepared
@@ -177,7 +176,7 @@ def num_train_examples(source: Any, max_examples: int | None) -> int:
 
 
 def eval_batches(source: Any, *, global_batch: int, workers: int = 0, process_index: int = 0,
-                 process_count: int = 1) -> Iterator[dict[str, np.ndarray]]:
+                 process_count: int = 1) -> grain.DatasetIterator:
   """Every example once, in record order; the last batch padded (mask 0)."""
   rows = EvalSource(source, global_batch=global_batch, process_index=process_index,
                     process_count=process_count)

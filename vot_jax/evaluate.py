@@ -93,16 +93,24 @@ def evaluate(model: Any, variables: Any, source: Any, batch_size: int,
   batches = data.eval_batches(source, global_batch=batch_size, workers=workers,
                               process_index=jax.process_index(),
                               process_count=jax.process_count())
+  bar = None
   if progress and jax.process_index() == 0:
     from tqdm import tqdm
 
-    batches = tqdm(batches, total=-(-len(source) // batch_size), unit="batch", desc="eval")
-  for local in batches:
-    g = parallel.to_global({k: local[k] for k in ("video", "label", "mask")}, mesh)
-    preds.append(parallel.to_host(predict(variables, g["video"])))
-    labels.append(parallel.to_host(g["label"]))
-    masks.append(parallel.to_host(g["mask"]))
-    ids.append(local["id"])
+    bar = tqdm(total=-(-len(source) // batch_size), unit="batch", desc="eval")
+  try:
+    for local in batches:
+      g = parallel.to_global({k: local[k] for k in ("video", "label", "mask")}, mesh)
+      preds.append(parallel.to_host(predict(variables, g["video"])))
+      labels.append(parallel.to_host(g["label"]))
+      masks.append(parallel.to_host(g["mask"]))
+      ids.append(local["id"])
+      if bar is not None:
+        bar.update(1)
+  finally:
+    batches.close()
+    if bar is not None:
+      bar.close()
   pred, label = np.concatenate(preds), np.concatenate(labels)
   mask = np.concatenate(masks) > 0
   id_arr = _global_ids(np.concatenate(ids), batch_size // jax.process_count())

@@ -377,7 +377,8 @@ def checkpoint_manager(directory: str, keep: int) -> ocp.CheckpointManager:
   """Keeps the latest `keep` checkpoints (items "state" and "data") in `directory`."""
   options = ocp.CheckpointManagerOptions(
       preservation_policy=ocp.checkpoint_managers.LatestN(keep),
-      enable_async_checkpointing=False)
+      enable_async_checkpointing=False,
+      cleanup_tmp_directories=True)  # a save cut short by a kill leaves a tmp dir
   return ocp.CheckpointManager(os.path.abspath(directory), options=options,
                                item_names=("state", "data"))
 
@@ -565,19 +566,22 @@ def train(config: TrainConfig) -> dict[str, Any]:
             seed=config.seed, start=data_state, max_examples=config.max_train_examples,
             workers=config.workers, process_index=jax.process_index(),
             process_count=jax.process_count())
-        for step in range(start + 1, total_steps + 1):
-          state, metrics = step_fn(state, parallel.to_global(next(batches), mesh))
-          pending.append((step, metrics))
-          progress.update(1)
-          end_of_epoch = step % steps_per_epoch == 0
-          if step % config.log_every == 0 or end_of_epoch:
-            flush()
-          if step % config.checkpoint_every == 0 or end_of_epoch:
-            flush()  # never save a state that came from a non-finite loss
-            save_checkpoint(manager, state,
-                            data.DataState(step // steps_per_epoch, step % steps_per_epoch))
-            checkpointed = step
-        flush()
+        try:
+          for step in range(start + 1, total_steps + 1):
+            state, metrics = step_fn(state, parallel.to_global(next(batches), mesh))
+            pending.append((step, metrics))
+            progress.update(1)
+            end_of_epoch = step % steps_per_epoch == 0
+            if step % config.log_every == 0 or end_of_epoch:
+              flush()
+            if step % config.checkpoint_every == 0 or end_of_epoch:
+              flush()  # never save a state that came from a non-finite loss
+              save_checkpoint(manager, state,
+                              data.DataState(step // steps_per_epoch, step % steps_per_epoch))
+              checkpointed = step
+          flush()
+        finally:
+          batches.close()
       manager.wait_until_finished()
     finally:
       progress.close()

@@ -1,0 +1,176 @@
+"""Does the input pipeline hold the train step back? End-to-end vs step-only examples/s.
+
+    .venv/bin/python bench/train_throughput.py [--model swin] [--preset tiny|paper]
+        [--precision float32|bfloat16] [--batch-size B] [--steps N] [--workers K]
+
+Measures, in one run, on simulated ball_single recordings prepared at the model's
+input size:
+  pipeline:    the grain input pipeline alone (decode + batch), videos/s;
+  step-only:   the jitted train step on one batch already on the devices;
+  end-to-end:  pipeline + host-to-device + step, as `vot_jax.train` runs it.
+The ratio end-to-end / step-only is the share of the step's speed the input
+keeps; 1.0 means the pipeline keeps up. Each figure is the median over windows
+of --steps steps (after --warmup steps, which include compiling).
+
+On a GPU backend the defaults become the paper preset in bfloat16 with 4 videos
+per device (the paper's batch); on CPU the tiny preset in float32.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+
+from tfds_cloudgripper.simulate import simulate_dataset
+from tfds_cloudgripper.subsets import get_subset
+from vot_jax import data, parallel, train
+from vot_jax.models import count_params, create_model
+
+
+def machine() -> str:
+  try:
+    out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    model = next(line.split(":", 1)[1].strip() for line in out.splitlines()
+                 if line.startswith("Model name"))
+  except (OSError, subprocess.CalledProcessError, StopIteration):
+    model = platform.processor() or "unknown CPU"
+  devices = jax.devices()
+  return (f"{model}, {os.cpu_count()} cores; jax {jax.__version__} {jax.default_backend()}, "
+          f"{len(devices)} x {devices[0].device_kind}")
+
+
+def windows(run_window, count: int) -> list[float]:
+  """Seconds per window, `count` windows."""
+  times = []
+  for _ in range(count):
+    t = time.perf_counter()
+    run_window()
+    times.append(time.perf_counter() - t)
+  return times
+
+
+def main(argv: list[str] | None = None) -> int:
+  gpu = jax.default_backend() == "gpu"
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("--model", default="swin", choices=train.MODELS)
+  p.add_argument("--preset", default="paper" if gpu else "tiny", choices=train.PRESETS)
+  p.add_argument("--precision", default="bfloat16" if gpu else "float32",
+                 choices=train.PRECISIONS)
+  p.add_argument("--batch-size", type=int, default=4 * jax.device_count(),
+                 help="global batch (default: 4 per device, the paper's)")
+  p.add_argument("--steps", type=int, default=5, help="steps per timed window")
+  p.add_argument("--windows", type=int, default=3, help="timed windows per mode")
+  p.add_argument("--warmup", type=int, default=2, help="untimed steps first (compile)")
+  p.add_argument("--workers", type=int, default=0, help="input worker processes")
+  p.add_argument("--videos", type=int, default=None,
+                 help="simulated training videos (default: 8 batches; epochs repeat them)")
+  p.add_argument("--data-dir", default=None, help="prepared data (default: a temp dir)")
+  p.add_argument("--manual-dir", default=None,
+                 help="raw recordings (default: simulate into a temp dir)")
+  args = p.parse_args(argv)
+
+  mesh = parallel.make_mesh()
+  model = create_model(args.model, args.preset, dtype=args.precision)
+  s = model.image_size
+  needed = 1 + args.steps * args.windows  # batches each iterator below reads
+  with tempfile.TemporaryDirectory() as tmp:
+    manual = args.manual_dir
+    if manual is None:
+      manual = os.path.join(tmp, "raw")
+      # Top frames a little larger than the model's input, 16:9 like the real camera.
+      simulate_dataset(manual, [get_subset("ball_single")], n_train=args.videos or 8 * args.batch_size,
+                       n_test=1, seed=0, top_size=(2 * s, max(s, (2 * s * 9) // 16)),
+                       bottom_size=(160, 120), workers=max(1, (os.cpu_count() or 1) // 2),
+                       progress=False)
+    source = data.open_split("ball_single", "train", image_size=s,
+                             data_dir=args.data_dir or os.path.join(tmp, "prepared"),
+                             manual_dir=manual)
+    epochs = -(-needed // data.steps_per_epoch(len(source), args.batch_size))
+
+    def batches():
+      return data.train_batches(source, global_batch=args.batch_size, epochs=epochs, seed=0,
+                                start=data.DataState(), workers=args.workers,
+                                process_index=jax.process_index(),
+                                process_count=jax.process_count())
+
+    config = train.TrainConfig(workdir="unused", model=args.model, preset=args.preset,
+                               precision=args.precision)
+    optimizer = train.make_optimizer(config, train.learning_rate_schedule(config, 1000))
+    state = train.init_state(model, optimizer, 0, mesh)
+    step = train.jit_train_step(train.make_train_step(model, optimizer), state, mesh)
+
+    # Pipeline alone (its own iterator, so the step's timing below is undisturbed).
+    it = batches()
+    next(it)  # start-up: threads, worker processes
+
+    def pipeline_window():
+      for _ in range(args.steps):
+        next(it)
+
+    pipe = windows(pipeline_window, args.windows)
+    it.close()
+
+    it = batches()
+    batch = parallel.to_global(next(it), mesh)
+    t = time.perf_counter()
+    for _ in range(args.warmup):
+      state, metrics = step(state, batch)
+    jax.block_until_ready(metrics)
+    warmup_s = time.perf_counter() - t
+
+    def step_window():
+      nonlocal state
+      for _ in range(args.steps):
+        state, m = step(state, batch)
+      jax.block_until_ready(m)
+
+    def e2e_window():
+      nonlocal state
+      for _ in range(args.steps):
+        state, m = step(state, parallel.to_global(next(it), mesh))
+      jax.block_until_ready(m)
+
+    step_only = windows(step_window, args.windows)
+    e2e = windows(e2e_window, args.windows)
+    it.close()
+
+  def rate(times):
+    return args.steps * args.batch_size / statistics.median(times)
+
+  result = {
+      "machine": machine(), "model": args.model, "preset": args.preset,
+      "precision": args.precision, "params": count_params(state.params),
+      "image_size": s, "batch_size": args.batch_size, "workers": args.workers,
+      "steps_per_window": args.steps, "windows": args.windows,
+      "warmup_s_incl_compile": round(warmup_s, 1),
+      "pipeline_videos_per_s": round(rate(pipe), 3),
+      "step_only_videos_per_s": round(rate(step_only), 3),
+      "end_to_end_videos_per_s": round(rate(e2e), 3),
+      "window_s": {"pipeline": [round(t, 3) for t in pipe],
+                   "step_only": [round(t, 3) for t in step_only],
+                   "end_to_end": [round(t, 3) for t in e2e]},
+  }
+  result["end_to_end_over_step_only"] = round(
+      result["end_to_end_videos_per_s"] / result["step_only_videos_per_s"], 3)
+  print(f"machine: {result['machine']}")
+  print(f"{args.model}/{args.preset} {args.precision}, {result['params']:,} params, "
+        f"{s}px, batch {args.batch_size}, workers {args.workers}")
+  print(f"  pipeline alone : {result['pipeline_videos_per_s']:9.2f} videos/s")
+  print(f"  step only      : {result['step_only_videos_per_s']:9.2f} videos/s")
+  print(f"  end to end     : {result['end_to_end_videos_per_s']:9.2f} videos/s  "
+        f"(x{result['end_to_end_over_step_only']:.3f} of step-only)")
+  print(json.dumps(result, sort_keys=True))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
