@@ -257,6 +257,24 @@ class PartitionAttention(nn.Module):
     return merge(x)
 
 
+class MaxViTAttention(nn.Module):
+  """Block attention, then grid (MaxViT) or again block (MaxViT-2) attention, each + MLP."""
+
+  config: MaxViTConfig
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
+    c = self.config
+    kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+    for name, partition in (("block", "block"), ("second", c.second_attention)):
+      x = PartitionAttention(partition, c.window, c.dim_head, c.dropout, name=name, **kw)(
+        x, train=train
+      )
+    return x
+
+
 class MaxViTBlock(nn.Module):
   features: int
   downsample: bool
@@ -271,11 +289,7 @@ class MaxViTBlock(nn.Module):
     x = MBConv(
       self.features, self.downsample, c.mbconv_expansion, c.mbconv_shrinkage, name="mbconv", **kw
     )(x, train=train)
-    for name, partition in (("block_attention", "block"), ("second_attention", c.second_attention)):
-      x = PartitionAttention(partition, c.window, c.dim_head, c.dropout, name=name, **kw)(
-        x, train=train
-      )
-    return x
+    return MaxViTAttention(c, name="attention", **kw)(x, train=train)
 
 
 class MaxViT(nn.Module):

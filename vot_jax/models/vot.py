@@ -54,10 +54,14 @@ class VOT(nn.Module):
     encoder = MaxViT if isinstance(self.spatial, MaxViTConfig) else Swin
     self.encoder = encoder(self.spatial, **kw)
     self.token_learner = TokenLearner(self.num_tokens, self.token_learner_ff_mult, **kw)
-    self.transformer = TemporalTransformer(self.temporal, **kw)
-    self.norm = layer_norm(use_bias=False, **kw)
-    dim = self.spatial.out_dim
-    self.head = dense(GRID[0] * GRID[1], dim, **kw)
+    # The temporal stack and head always compute in float32: their keys and values are
+    # projected from the un-normalised residual stream (as the reference), so attention logits
+    # are large and bfloat16 rounding flips the softmax (17% error on identical tokens at init).
+    # They are ~2% of the FLOPs.
+    f32 = {"dtype": jnp.float32, "param_dtype": self.param_dtype}
+    self.transformer = TemporalTransformer(self.temporal, **f32)
+    self.norm = layer_norm(use_bias=False, **f32)
+    self.head = dense(GRID[0] * GRID[1], self.spatial.out_dim, **f32)
 
   def _check_video(self, video: jax.Array) -> None:
     s = self.image_size
@@ -69,27 +73,30 @@ class VOT(nn.Module):
       raise ValueError(f"VOT({self.variant}): video must be uint8 or float, got {video.dtype}")
 
   def temporal_features(self, video: jax.Array, train: bool = False) -> jax.Array:
-    """(B, T, num_tokens, D): tokens after the causal temporal stack."""
+    """(B, T, num_tokens, D) float32: tokens after the causal temporal stack."""
     self._check_video(video)
     b, t = video.shape[:2]
     frames = video.reshape(b * t, *video.shape[2:]).astype(self.dtype)
     feats = self.encoder(frames, train=train)
     tokens = self.token_learner(feats)
     tokens = tokens.reshape(b, t, self.num_tokens, tokens.shape[-1])
-    pos = posemb_sincos_1d(t, tokens.shape[-1]).astype(tokens.dtype)
-    return self.transformer(tokens + pos[None, :, None, :], train=train)
+    pos = posemb_sincos_1d(t, tokens.shape[-1])
+    return self.transformer(tokens.astype(jnp.float32) + pos[None, :, None, :], train=train)
 
   def __call__(self, video: jax.Array, train: bool = False) -> jax.Array:
     tokens = self.temporal_features(video, train=train)
-    pooled = jnp.mean(tokens.astype(jnp.float32), axis=(1, 2)).astype(self.dtype)
-    logits = self.head(self.norm(pooled))
-    return logits.reshape(-1, *GRID).astype(jnp.float32)
+    logits = self.head(self.norm(jnp.mean(tokens, axis=(1, 2))))
+    return logits.reshape(-1, *GRID)
 
 
 _TEMPORAL_PAPER = TemporalConfig()
 _TEMPORAL_TINY = TemporalConfig(depth=2, heads=8, dim_head=8)
-# Tiny: 64x64 frames, three stages down to a 4x4 map, window 4 (so block and grid
-# partitions differ in the first stages, and Swin's shifted windows are exercised).
+# Tiny: 64x64 frames, two stages down to an 8x8 map, window 4 (so block and grid partitions
+# differ, and Swin's shifted windows wrap); few layers keep CPU compiles short.
+_MAXVIT_TINY = MaxViTConfig(stem_dim=16, dims=(16, 32), depths=(1, 1), dim_head=8, window=4)
+_SWIN_TINY = SwinConfig(
+  embed_dim=16, depths=(2, 2), heads=(2, 4), head_dim=8, window=4, downscaling=(4, 2)
+)
 _CONFIGS: dict[tuple[str, str], dict[str, Any]] = {
   ("maxvit", "paper"): {"image_size": 224, "spatial": MaxViTConfig(), "temporal": _TEMPORAL_PAPER},
   ("maxvit2", "paper"): {
@@ -98,32 +105,13 @@ _CONFIGS: dict[tuple[str, str], dict[str, Any]] = {
     "temporal": _TEMPORAL_PAPER,
   },
   ("swin", "paper"): {"image_size": 224, "spatial": SwinConfig(), "temporal": _TEMPORAL_PAPER},
-  ("maxvit", "tiny"): {
-    "image_size": 64,
-    "spatial": MaxViTConfig(
-      stem_dim=16, dims=(16, 32, 64), depths=(1, 1, 1), dim_head=16, window=4
-    ),
-    "temporal": _TEMPORAL_TINY,
-  },
+  ("maxvit", "tiny"): {"image_size": 64, "spatial": _MAXVIT_TINY, "temporal": _TEMPORAL_TINY},
   ("maxvit2", "tiny"): {
     "image_size": 64,
-    "spatial": MaxViTConfig(
-      stem_dim=16,
-      dims=(16, 32, 64),
-      depths=(1, 1, 1),
-      dim_head=16,
-      window=4,
-      second_attention="block",
-    ),
+    "spatial": dataclasses.replace(_MAXVIT_TINY, second_attention="block"),
     "temporal": _TEMPORAL_TINY,
   },
-  ("swin", "tiny"): {
-    "image_size": 64,
-    "spatial": SwinConfig(
-      embed_dim=16, depths=(2, 2, 2), heads=(1, 2, 4), head_dim=16, window=4, downscaling=(4, 2, 2)
-    ),
-    "temporal": _TEMPORAL_TINY,
-  },
+  ("swin", "tiny"): {"image_size": 64, "spatial": _SWIN_TINY, "temporal": _TEMPORAL_TINY},
 }
 
 _TOP_LEVEL = ("image_size", "num_tokens", "token_learner_ff_mult", "dtype", "param_dtype")
@@ -194,13 +182,20 @@ def _flops(compiled: Any) -> float:
   return float(cost["flops"])
 
 
-def flops_per_video(model: VOT, frames: int = 25, batch: int = 1) -> dict[str, float]:
-  """XLA cost-analysis FLOPs per video: {"forward": eval forward, "forward_backward": gradient
-  of an MSE loss w.r.t. the parameters in training mode (dropout, batch statistics)}.
+def flops_per_video(
+  model: VOT, image_size: int | None = None, frames: int = 25, batch: int = 1
+) -> dict[str, float]:
+  """XLA cost-analysis FLOPs per video: {"forward": the eval forward pass, "train": forward +
+  backward of the training step (gradient of an MSE loss w.r.t. the parameters, with dropout
+  and batch statistics)}.
 
-  Compiles both functions for `batch` videos of `frames` frames at `model.image_size`
-  (abstract inputs: nothing model-sized is allocated); about a minute per paper model on CPU.
+  At `image_size` (default `model.image_size`), for `batch` videos of `frames` frames. Both
+  functions are compiled for abstract inputs (nothing model-sized is allocated): about half a
+  minute per paper model on CPU.
   """
+  if image_size is not None and image_size != model.image_size:
+    model.spatial.check_image_size(image_size)
+    model = model.clone(image_size=image_size)
   s = model.image_size
   variables = abstract_variables(model, frames=1)
   video = jax.ShapeDtypeStruct((batch, frames, s, s, 3), jnp.uint8)
@@ -214,7 +209,7 @@ def flops_per_video(model: VOT, frames: int = 25, batch: int = 1) -> dict[str, f
       {"params": params, **others},
       video,
       train=True,
-      rngs={"dropout": jax.random.key(0)},
+      rngs={"dropout": jax.random.key(0, impl="rbg")},
       mutable=["batch_stats"],
     )
     return jnp.mean((out - target) ** 2)
@@ -223,4 +218,4 @@ def flops_per_video(model: VOT, frames: int = 25, batch: int = 1) -> dict[str, f
   others = {k: v for k, v in variables.items() if k != "params"}
   fwd = jax.jit(forward).lower(variables, video).compile()
   bwd = jax.jit(jax.grad(loss)).lower(params, others, video, target).compile()
-  return {"forward": _flops(fwd) / batch, "forward_backward": _flops(bwd) / batch}
+  return {"forward": _flops(fwd) / batch, "train": _flops(bwd) / batch}

@@ -1,0 +1,97 @@
+"""Shared model layers: window/grid partitions, relative positions, attention, embeddings."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vot_jax.models import layers
+
+
+def _coords(h, w):
+  return jnp.arange(h * w).reshape(1, h, w, 1)
+
+
+def test_block_partition_groups_adjacent_pixels():
+  h, w, win = 8, 12, 4
+  parts = np.asarray(layers.block_partition(_coords(h, w), win))
+  assert parts.shape == (1, 2, 3, 4, 4, 1)
+  for a in range(2):
+    for b in range(3):
+      rows, cols = np.divmod(parts[0, a, b, :, :, 0], w)
+      np.testing.assert_array_equal(rows, a * win + np.arange(win)[:, None] + 0 * cols)
+      np.testing.assert_array_equal(cols, b * win + np.arange(win)[None, :] + 0 * rows)
+
+
+def test_grid_partition_groups_pixels_spaced_apart():
+  h, w, g = 8, 12, 4
+  parts = np.asarray(layers.grid_partition(_coords(h, w), g))
+  assert parts.shape == (1, 2, 3, 4, 4, 1)
+  for a in range(2):
+    for b in range(3):
+      rows, cols = np.divmod(parts[0, a, b, :, :, 0], w)
+      np.testing.assert_array_equal(rows, a + (h // g) * np.arange(g)[:, None] + 0 * cols)
+      np.testing.assert_array_equal(cols, b + (w // g) * np.arange(g)[None, :] + 0 * rows)
+
+
+@pytest.mark.parametrize(
+  ("split", "merge"),
+  [(layers.block_partition, layers.block_merge), (layers.grid_partition, layers.grid_merge)],
+)
+def test_merge_inverts_partition(split, merge):
+  x = jax.random.normal(jax.random.key(0), (2, 8, 12, 3))
+  np.testing.assert_array_equal(merge(split(x, 4)), x)
+
+
+def test_relative_position_index_depends_only_on_offset():
+  win = 3
+  idx = layers.relative_position_index(win)
+  cells = [(i, j) for i in range(win) for j in range(win)]
+  by_offset = {}
+  for p, (pi, pj) in enumerate(cells):
+    for q, (qi, qj) in enumerate(cells):
+      by_offset.setdefault((pi - qi, pj - qj), set()).add(int(idx[p, q]))
+  assert all(len(v) == 1 for v in by_offset.values())
+  values = sorted(v.pop() for v in by_offset.values())
+  assert values == list(range((2 * win - 1) ** 2))
+
+
+def test_attention_dropout_is_unbiased_and_drops():
+  keys = jax.random.split(jax.random.key(0), 4)
+  q, k, v = (jax.random.normal(key, (1, 5, 2, 4)) for key in keys[:3])
+  bias = jax.random.normal(keys[3], (1, 2, 5, 5))
+  exact = jax.jit(layers.attention)(q, k, v, bias=bias)
+
+  @jax.jit
+  @jax.vmap
+  def dropped(key):
+    return layers.attention(
+      q, k, v, bias=bias, dropout_rate=0.3, deterministic=False, dropout_rng=key
+    )
+
+  samples = dropped(jax.random.split(jax.random.key(1), 4000))
+  assert float(jnp.abs(samples[0] - exact).max()) > 1e-3
+  np.testing.assert_allclose(samples.mean(0), exact, atol=0.05)
+
+
+def test_attention_multi_query_matches_repeated_heads():
+  keys = jax.random.split(jax.random.key(0), 3)
+  q = jax.random.normal(keys[0], (2, 6, 4, 8))
+  k, v = (jax.random.normal(key, (2, 6, 1, 8)) for key in keys[1:])
+  mask = jnp.tril(jnp.ones((6, 6), bool))[None, None]
+  attend = jax.jit(layers.attention)
+  shared = attend(q, k, v, mask=mask)
+  repeated = attend(q, jnp.repeat(k, 4, 2), jnp.repeat(v, 4, 2), mask=mask)
+  np.testing.assert_allclose(shared, repeated, rtol=1e-6, atol=1e-6)
+
+
+def test_posemb_sincos_1d():
+  emb = np.asarray(layers.posemb_sincos_1d(5, 8))
+  assert emb.shape == (5, 8)
+  np.testing.assert_allclose(emb[0], [0, 0, 0, 0, 1, 1, 1, 1])
+  n = np.arange(5)
+  np.testing.assert_allclose(emb[:, 0], np.sin(n), rtol=1e-6)  # fastest frequency: 1
+  np.testing.assert_allclose(emb[:, 3], np.sin(n / 1e4), rtol=1e-5)  # slowest: 1/10000
+  np.testing.assert_allclose(emb[:, 7], np.cos(n / 1e4), rtol=1e-6)
+  with pytest.raises(ValueError, match="even dim"):
+    layers.posemb_sincos_1d(5, 7)

@@ -1,0 +1,118 @@
+"""MaxViT encoder: depthwise conv, MBConv batch norm, block/grid attention locality."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vot_jax.models.maxvit import (
+  MaxViT,
+  MaxViTAttention,
+  MaxViTConfig,
+  MBConv,
+  PartitionAttention,
+  depthwise_conv,
+)
+
+
+def dependencies(module: nn.Module, shape: tuple[int, ...]) -> np.ndarray:
+  """(H*W, H*W) bool: output pixel p depends on input pixel q (exact zero Jacobian otherwise)."""
+  x = jax.random.normal(jax.random.key(0), shape)
+  variables = jax.jit(module.init)(jax.random.key(1), x)
+  jac = jax.jit(jax.jacrev(lambda x: module.apply(variables, x)))(x)
+  h, w = shape[1:3]
+  jac = jnp.abs(jac[0]).reshape(h * w, -1, *shape)[:, :, 0]
+  return np.asarray(jac.reshape(h * w, -1, h * w, shape[-1]).max(axis=(1, 3)) > 0)
+
+
+def _same(fn, h, w):
+  cells = [(i, j) for i in range(h) for j in range(w)]
+  return np.array([[fn(p) == fn(q) for q in cells] for p in cells])
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("size", [7, 8])
+def test_depthwise_conv_matches_grouped_convolution(stride, size):
+  x = jax.random.normal(jax.random.key(0), (2, size, size, 5))
+  k = jax.random.normal(jax.random.key(1), (3, 3, 1, 5))
+  want = jax.lax.conv_general_dilated(
+    x,
+    k,
+    (stride, stride),
+    ((1, 1), (1, 1)),
+    dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    feature_group_count=5,
+  )
+  got = jax.jit(depthwise_conv, static_argnums=2)(x, k, stride)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_block_attention_stays_in_its_window():
+  h, w, win = 8, 12, 4
+  deps = dependencies(PartitionAttention("block", win, dim_head=4), (1, h, w, 8))
+  np.testing.assert_array_equal(deps, _same(lambda p: (p[0] // win, p[1] // win), h, w))
+
+
+def test_grid_attention_stays_in_its_grid_group():
+  h, w, g = 8, 12, 4
+  deps = dependencies(PartitionAttention("grid", g, dim_head=4), (1, h, w, 8))
+  np.testing.assert_array_equal(deps, _same(lambda p: (p[0] % (h // g), p[1] % (w // g)), h, w))
+
+
+def test_maxvit2_second_attention_is_merged_back_into_the_same_windows():
+  # Block attention twice must keep every window local; merging the second one back with
+  # the grid pattern (as the reference does) would mix windows.
+  h, w, win = 8, 8, 2
+  config = MaxViTConfig(dims=(8,), depths=(1,), dim_head=4, window=win, second_attention="block")
+  deps = dependencies(MaxViTAttention(config), (1, h, w, 8))
+  np.testing.assert_array_equal(deps, _same(lambda p: (p[0] // win, p[1] // win), h, w))
+
+
+def test_maxvit_block_then_grid_reaches_the_blocks_of_the_grid_group():
+  h, w, win = 8, 8, 2
+  config = MaxViTConfig(dims=(8,), depths=(1,), dim_head=4, window=win)
+  deps = dependencies(MaxViTAttention(config), (1, h, w, 8))
+  cells = [(i, j) for i in range(h) for j in range(w)]
+  group = lambda p: (p[0] % (h // win), p[1] % (w // win))  # noqa: E731
+  block = lambda p: (p[0] // win, p[1] // win)  # noqa: E731
+  want = np.array(
+    [
+      [any(group(r) == group(p) and block(r) == block(q) for r in cells) for q in cells]
+      for p in cells
+    ]
+  )
+  np.testing.assert_array_equal(deps, want)
+
+
+def test_mbconv_batch_norm_uses_batch_statistics_only_in_training():
+  mb = MBConv(8, downsample=True)
+  x = jax.random.normal(jax.random.key(0), (4, 8, 8, 4)) * 3 + 1
+  variables = jax.jit(mb.init)(jax.random.key(1), x)
+  assert set(variables) == {"params", "batch_stats"}
+  train = jax.jit(lambda v, x: mb.apply(v, x, train=True, mutable=["batch_stats"]))
+  evaluate = jax.jit(mb.apply)
+  out, updates = train(variables, x)
+  assert out.shape == (4, 4, 4, 8)
+  changed = jax.tree.map(
+    lambda a, b: bool(jnp.any(a != b)), updates["batch_stats"], variables["batch_stats"]
+  )
+  assert all(jax.tree.leaves(changed))
+  # Eval: each image alone gives the same result as in a batch; training mixes the batch.
+  eval_all = evaluate(variables, x)
+  np.testing.assert_allclose(evaluate(variables, x[:1]), eval_all[:1], rtol=1e-5, atol=1e-5)
+  train_one, _ = train(variables, x[:1])
+  assert float(jnp.abs(train_one - out[:1]).max()) > 1e-3
+
+
+def test_maxvit_encoder_shape_and_bad_sizes():
+  config = MaxViTConfig(stem_dim=8, dims=(8, 16), depths=(1, 2), dim_head=4, window=2)
+  x = jnp.zeros((3, 32, 32, 3))
+  variables = jax.eval_shape(MaxViT(config).init, jax.random.key(0), x)
+  out = jax.eval_shape(MaxViT(config).apply, variables, x)
+  assert out.shape == (3, 4, 4, 16)
+  config.check_image_size(32)
+  with pytest.raises(ValueError, match="window 2"):
+    config.check_image_size(40)
+  with pytest.raises(ValueError, match="multiples of 4"):
+    MaxViTConfig(dims=(6,), depths=(1,), dim_head=4)
