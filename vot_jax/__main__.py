@@ -7,7 +7,11 @@ import sys
 from tfds_cloudgripper.cli import dispatch
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("vot_jax.demo", "the end-to-end demo that `make demo` runs"),
+    "demo": ("vot_jax.demo", "the end-to-end demo that `make demo` runs (the smoke sweep)"),
+    "models": ("vot_jax.models.__main__", "parameters and GFLOPs of each variant and preset"),
+    "train": ("vot_jax.train", "train one model on one sub-dataset (resumable)"),
+    "evaluate": ("vot_jax.evaluate", "PE of a trained run on a test split"),
+    "sweep": ("vot_jax.sweep", "run a sweep spec's train/eval cells and write its report"),
 }
 
 

@@ -1,19 +1,36 @@
-"""`make demo`: the most complete end-to-end path the project has so far."""
+"""`make demo`: the smoke sweep, end to end on simulated recordings.
+
+Simulates the 18 sub-datasets at small scale, builds their records, trains the
+tiny VOT-MaxViT on each, runs every evaluation of Tables I and II and the
+Fig. 5 fine-tuning curves, and prints the report. Rerunning resumes.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-import jax
+from vot_jax import sweep
+from vot_jax.spec import load_spec
 
-from tfds_cloudgripper import subsets
+SMOKE_SPEC = Path(__file__).resolve().parents[1] / "sweeps" / "smoke.yaml"
 
 
 def main(argv: list[str] | None = None) -> int:
-  argparse.ArgumentParser(prog="python -m vot_jax demo", description=__doc__).parse_args(argv)
-  print(f"JAX {jax.__version__} on {jax.default_backend()}: {jax.devices()}")
-  return subsets.main([])
+  parser = argparse.ArgumentParser(prog="python -m vot_jax.demo", description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--spec", type=Path, default=SMOKE_SPEC, help="default: %(default)s")
+  parser.add_argument("--workdir", type=Path, help="default: runs/<spec name>")
+  args = parser.parse_args(argv)
+  extra = ["--workdir", str(args.workdir)] if args.workdir else []
+  status = sweep.main([str(args.spec), *extra])
+  if status != 2:  # the spec was valid: show what the sweep wrote
+    workdir = args.workdir or sweep.default_workdir(args.spec, load_spec(args.spec))
+    report = workdir / "report.md"
+    if report.exists():
+      print("\n" + report.read_text())
+  return status
 
 
 if __name__ == "__main__":

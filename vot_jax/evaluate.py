@@ -23,6 +23,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from vot_jax import data, parallel
+from vot_jax.programs import ProgramCache, model_key
 
 VARIABLES_DIR = "variables"  # the finished run's model variables, inside a workdir
 
@@ -81,14 +82,16 @@ def _global_ids(ids: np.ndarray, local_batch: int) -> np.ndarray:
 
 
 def evaluate(model: Any, variables: Any, source: Any, batch_size: int,
-             mesh: jax.sharding.Mesh, workers: int = 0, progress: bool = False) -> dict[str, Any]:
+             mesh: jax.sharding.Mesh, workers: int = 0, progress: bool = False,
+             programs: ProgramCache | None = None) -> dict[str, Any]:
   """PE of `model` over every example of `source` (a tfds data source or like).
 
   Returns {"pe", "num_videos", "pred" (N,12,16), "label", "id" (N,), "error" (N,)}.
   Reusable: load a model once, call this for several test splits.
   """
   parallel.local_batch_size(batch_size, mesh)
-  predict = make_predict_fn(model, mesh)
+  programs = ProgramCache() if programs is None else programs
+  predict = programs.get(("predict", model_key(model), mesh), lambda: make_predict_fn(model, mesh))
   preds, labels, masks, ids = [], [], [], []
   batches = data.eval_batches(source, global_batch=batch_size, workers=workers,
                               process_index=jax.process_index(),

@@ -20,13 +20,12 @@ from typing import Any
 import yaml
 
 from tfds_cloudgripper.subsets import SUBSET_NAMES
+from vot_jax.train import DEFAULT_LR  # the paper's learning rates
 
 VARIANTS = ("maxvit", "maxvit2", "swin")
 PRESETS = ("paper", "tiny")
 PRECISIONS = ("float32", "bfloat16")
 REPORTS = ("table1", "table2", "fig5")
-# The paper's learning rates (Sec. IV): Adam, constant.
-PAPER_LR = {"maxvit": 1e-4, "maxvit2": 1e-4, "swin": 1e-5}
 
 
 class SpecError(ValueError):
@@ -272,7 +271,7 @@ def _models(raw: Any) -> tuple[dict[str, float], str]:
     _choice(name, "models.variants", VARIANTS)
     options = _require(options or {}, where)
     _check_keys(options, where, ("lr",))
-    lr = options.get("lr", PAPER_LR[name])
+    lr = options.get("lr", DEFAULT_LR[name])
     if isinstance(lr, bool) or not isinstance(lr, int | float) or not 0 < lr < 1:
       raise SpecError(f"{where}.lr: expected a learning rate in (0, 1), got {lr!r}")
     variants[name] = float(lr)

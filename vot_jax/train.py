@@ -36,6 +36,7 @@ import optax
 import orbax.checkpoint as ocp
 
 from vot_jax import data, evaluate, parallel
+from vot_jax.programs import ProgramCache, model_key
 
 # The paper's learning rates (Adam, constant): Sec. IV and the reference code.
 DEFAULT_LR = {"maxvit": 1e-4, "maxvit2": 1e-4, "swin": 1e-5}
@@ -174,12 +175,16 @@ def make_optimizer(config: TrainConfig,
 
 
 def _fresh_state(model: Any, optimizer: optax.GradientTransformation, seed: int,
-                 variables: Any, sharding: jax.sharding.Sharding) -> TrainState:
+                 variables: Any, sharding: jax.sharding.Sharding,
+                 programs: ProgramCache | None = None) -> TrainState:
   init_rng, rng = jax.random.split(jax.random.PRNGKey(seed))
   if variables is None:
     s = model.image_size
     video = jnp.zeros((1, 1, s, s, 3), jnp.uint8)  # parameter shapes do not depend on B or T
-    variables = jax.jit(model.init, out_shardings=sharding)({"params": init_rng}, video)
+    programs = ProgramCache() if programs is None else programs
+    init = programs.get(("init", model_key(model), sharding),
+                        lambda: jax.jit(model.init, out_shardings=sharding))
+    variables = init({"params": init_rng}, video)
   variables = dict(variables)
   params = variables.pop("params")
   return TrainState(step=jnp.zeros((), jnp.int32), params=params, model_state=variables,
@@ -187,14 +192,16 @@ def _fresh_state(model: Any, optimizer: optax.GradientTransformation, seed: int,
 
 
 def init_state(model: Any, optimizer: optax.GradientTransformation, seed: int,
-               mesh: jax.sharding.Mesh, variables: Any | None = None) -> TrainState:
+               mesh: jax.sharding.Mesh, variables: Any | None = None,
+               programs: ProgramCache | None = None) -> TrainState:
   """A fresh state, replicated on `mesh`; `variables` (e.g. a pre-trained run's) replace init.
 
   Only the model's init is compiled (it depends on the model alone); the optimizer
   state is made eagerly, so no compiled program depends on the learning rate.
   """
   replicated = parallel.replicated(mesh)
-  return jax.device_put(_fresh_state(model, optimizer, seed, variables, replicated), replicated)
+  state = _fresh_state(model, optimizer, seed, variables, replicated, programs)
+  return jax.device_put(state, replicated)
 
 
 def abstract_state(model: Any, optimizer: optax.GradientTransformation,
@@ -466,8 +473,20 @@ def _finished_result(workdir: str, total_steps: int) -> dict[str, Any] | None:
   return result if result.get("steps") == total_steps else None
 
 
-def train(config: TrainConfig) -> dict[str, Any]:
-  """Trains (or resumes) the run `config` describes; returns result.json's content."""
+def _optimizer_key(config: TrainConfig, schedule: float | optax.Schedule, total_steps: int) -> tuple:
+  """What the compiled step's optimizer depends on: a constant learning rate lives in
+  the optimizer state, a schedule is compiled in."""
+  key = ("adam", config.weight_decay, config.grad_clip)
+  if callable(schedule):
+    key += (config.schedule, config.learning_rate, config.warmup_steps, total_steps)
+  return key
+
+
+def train(config: TrainConfig, programs: ProgramCache | None = None) -> dict[str, Any]:
+  """Trains (or resumes) the run `config` describes; returns result.json's content.
+
+  `programs` shares jitted functions with other runs of this process (a sweep).
+  """
   from vot_jax.models import create_model
 
   mesh = parallel.make_mesh()
@@ -475,6 +494,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
   prepare_workdir(config)
   workdir = config.workdir
   primary = jax.process_index() == 0
+  programs = ProgramCache() if programs is None else programs
 
   model = create_model(config.model, config.preset, dtype=config.precision)
   train_source = data.open_split(config.subset, "train", image_size=model.image_size,
@@ -511,7 +531,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
   else:
     init_variables = (_load_init_variables(config.init_from, model) if config.init_from
                       else None)
-    state = init_state(model, optimizer, config.seed, mesh, init_variables)
+    state = init_state(model, optimizer, config.seed, mesh, init_variables, programs)
     del init_variables
 
   metrics_path = os.path.join(workdir, "metrics.jsonl")
@@ -519,7 +539,9 @@ def train(config: TrainConfig) -> dict[str, Any]:
   if primary:
     _truncate_metrics(metrics_path, start)
     writer = EventWriter(os.path.join(workdir, "tensorboard"))
-  step_fn = jit_train_step(make_train_step(model, optimizer), target, mesh)
+  step_fn = programs.get(
+      ("step", model_key(model), _optimizer_key(config, schedule, total_steps), mesh),
+      lambda: jit_train_step(make_train_step(model, optimizer), target, mesh))
 
   progress = _Progress(config.progress, total_steps, start, config.batch_size)
   pending: list[tuple[int, dict[str, jax.Array]]] = []
@@ -586,14 +608,15 @@ def train(config: TrainConfig) -> dict[str, Any]:
     finally:
       progress.close()
       manager.close()
-    return _finish(config, model, state, test_source, mesh, num_train, writer)
+    return _finish(config, model, state, test_source, mesh, num_train, writer, programs)
   finally:
     if writer is not None:
       writer.close()
 
 
 def _finish(config: TrainConfig, model: Any, state: TrainState, test_source: Any,
-            mesh: jax.sharding.Mesh, num_train: int, writer: EventWriter | None) -> dict:
+            mesh: jax.sharding.Mesh, num_train: int, writer: EventWriter | None,
+            programs: ProgramCache) -> dict:
   """Saves the final variables, evaluates on the test split, writes result.json."""
   workdir = config.workdir
   variables = state.variables()
@@ -602,7 +625,7 @@ def _finish(config: TrainConfig, model: Any, state: TrainState, test_source: Any
               force=True)
   eval_batch = config.eval_batch_size or evaluate.eval_batch_size(config.batch_size, mesh)
   ev = evaluate.evaluate(model, variables, test_source, eval_batch, mesh,
-                         workers=config.workers, progress=config.progress)
+                         workers=config.workers, progress=config.progress, programs=programs)
   evaluate.save_evaluation(ev, os.path.join(workdir, "eval"), config.subset,
                            {"subset": config.subset, "trained_on": config.subset,
                             "model": config.model, "preset": config.preset})
