@@ -1,0 +1,214 @@
+"""Forward+backward time of the VOT models.
+
+CPU (default without a GPU): seconds per video (batch 1, 25 frames) for each variant at the
+paper and tiny presets, float32, median of --repeats runs after compiling; the paper numbers
+are compared with the reference PyTorch code's (quoted, not measured here).
+
+GPU (--gpu, default when JAX's backend is a GPU): videos/s and model FLOP utilisation
+(XLA cost-analysis FLOPs of the step / time / the chip's dense bf16 peak) at several batch
+sizes, bfloat16 compute with float32 parameters, stopping new configurations after
+--budget-s seconds so the whole run stays under 5 minutes.
+
+Run: .venv/bin/python bench/model_step.py [--gpu] [--variants ...] [--presets ...]
+"""
+
+import argparse
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+
+from vot_jax.models import PRESETS, VARIANTS, create_model
+
+# Reference PyTorch 2.13 float32, one 25x224x224 video, forward+backward on a 2-core CPU
+# (REFERENCE.md): quoted, not measured here. MaxViT-2 has MaxViT's cost.
+REFERENCE_CPU_S = {"maxvit": 35.0, "maxvit2": 35.0, "swin": 30.0}
+# Dense bf16 peak FLOP/s by device kind substring.
+PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
+
+
+def machine() -> str:
+  cpu = platform.processor() or "unknown CPU"
+  try:
+    out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    cpu = next(ln.split(":", 1)[1].strip() for ln in out.splitlines() if "Model name" in ln)
+  except (OSError, subprocess.CalledProcessError, StopIteration):
+    pass
+  dev = jax.devices()[0]
+  load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+  return (
+    f"{cpu}, {os.cpu_count()} cores, load average {load} (machine shared with other jobs); "
+    f"jax {jax.__version__} on {dev.platform} ({dev.device_kind})"
+  )
+
+
+def make_step(model, batch: int, frames: int):
+  """A jitted forward+backward (MSE loss, training mode) and its inputs."""
+  s = model.image_size
+  video = jax.random.randint(jax.random.key(0), (batch, frames, s, s, 3), 0, 256)
+  video = video.astype(jnp.uint8)
+  target = jnp.zeros((batch, 12, 16), jnp.float32)
+  key = jax.random.key(0, impl="rbg")
+  variables = jax.jit(model.init)({"params": key}, video[:, :1])
+  params = variables["params"]
+  others = {k: v for k, v in variables.items() if k != "params"}
+
+  def loss(params, others, video, target, key):
+    out, updates = model.apply(
+      {"params": params, **others},
+      video,
+      train=True,
+      rngs={"dropout": key},
+      mutable=["batch_stats"],
+    )
+    return jnp.mean((out - target) ** 2), updates
+
+  step = jax.jit(jax.value_and_grad(loss, has_aux=True))
+  args = (params, others, video, target, key)
+  return step, args
+
+
+def time_step(step, args, repeats: int) -> tuple[float, list[float], float]:
+  """(compile seconds, per-run seconds, FLOPs per call)."""
+  t = time.perf_counter()
+  compiled = step.lower(*args).compile()
+  compile_s = time.perf_counter() - t
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, list | tuple) else cost
+  jax.block_until_ready(compiled(*args))  # warm-up
+  runs = []
+  for _ in range(repeats):
+    t = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    runs.append(time.perf_counter() - t)
+  return compile_s, runs, float(cost["flops"])
+
+
+def run_cpu(variants: Sequence[str], presets: Sequence[str], frames: int, repeats: int) -> None:
+  print(f"CPU forward+backward, float32, batch 1, {frames} frames, median of {repeats}")
+  print(
+    f"{'variant':<8s} {'preset':<6s} {'compile s':>9s} {'s/video':>9s} {'runs':<24s} "
+    f"{'GFLOP':>7s} {'GFLOP/s':>8s}  vs reference (quoted)"
+  )
+  for preset in presets:
+    for variant in variants:
+      model = create_model(variant, preset)
+      step, args = make_step(model, 1, frames)
+      compile_s, runs, flops = time_step(step, args, repeats)
+      med = statistics.median(runs)
+      ratio = ""
+      if preset == "paper" and frames == 25:
+        ref = REFERENCE_CPU_S[variant]
+        ratio = f"{ref:.0f} s quoted -> {ref / med:.2f}x faster"
+      print(
+        f"{variant:<8s} {preset:<6s} {compile_s:>9.1f} {med:>9.3f} "
+        f"{' '.join(f'{r:.3f}' for r in runs):<24s} {flops / 1e9:>7.1f} "
+        f"{flops / med / 1e9:>8.1f}  {ratio}",
+        flush=True,
+      )
+
+
+def run_gpu(
+  variants: Sequence[str],
+  batches: Sequence[int],
+  frames: int,
+  repeats: int,
+  budget_s: float,
+  peak: float | None,
+) -> None:
+  kind = jax.devices()[0].device_kind
+  if peak is None:
+    peak = next((v for k, v in PEAK_BF16.items() if k in kind), None)
+  peak_txt = f"{peak / 1e12:.0f} TFLOP/s" if peak else "unknown (pass --peak-tflops)"
+  print(
+    f"GPU {kind}: forward+backward, bfloat16 compute, float32 params, {frames} frames, "
+    f"paper preset, median of {repeats}; bf16 dense peak {peak_txt}"
+  )
+  print(
+    f"{'variant':<8s} {'batch':>5s} {'compile s':>9s} {'step s':>8s} {'videos/s':>9s} "
+    f"{'TFLOP/s':>8s} {'MFU':>6s}"
+  )
+  start = time.perf_counter()
+  for variant in variants:
+    model = create_model(variant, "paper", dtype="bfloat16")
+    for batch in batches:
+      if time.perf_counter() - start > budget_s:
+        print(f"{variant:<8s} {batch:>5d}  skipped: past the {budget_s:.0f} s budget")
+        continue
+      try:
+        step, args = make_step(model, batch, frames)
+        compile_s, runs, flops = time_step(step, args, repeats)
+      except (jax.errors.JaxRuntimeError, MemoryError) as e:  # e.g. out of memory: go on
+        print(f"{variant:<8s} {batch:>5d}  failed: {type(e).__name__}: {str(e)[:120]}")
+        continue
+      med = statistics.median(runs)
+      rate = flops / med
+      mfu = f"{rate / peak:6.1%}" if peak else "   n/a"
+      print(
+        f"{variant:<8s} {batch:>5d} {compile_s:>9.1f} {med:>8.4f} {batch / med:>9.1f} "
+        f"{rate / 1e12:>8.1f} {mfu}",
+        flush=True,
+      )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument(
+    "--gpu",
+    action="store_true",
+    default=None,
+    help="GPU mode (default: on when JAX's default backend is a GPU)",
+  )
+  parser.add_argument("--cpu", dest="gpu", action="store_false", help="force CPU mode")
+  parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+  parser.add_argument(
+    "--presets",
+    nargs="+",
+    choices=PRESETS,
+    default=list(PRESETS),
+    help="CPU mode only (GPU mode uses the paper preset)",
+  )
+  parser.add_argument("--frames", type=int, default=25)
+  parser.add_argument(
+    "--repeats",
+    type=int,
+    default=None,
+    help="timed runs after compiling (default 3 on CPU, 10 on GPU)",
+  )
+  parser.add_argument(
+    "--batches", type=int, nargs="+", default=[4, 8, 16], help="GPU batch sizes (videos)"
+  )
+  parser.add_argument(
+    "--budget-s",
+    type=float,
+    default=210.0,
+    help="GPU: start no new configuration after this many seconds",
+  )
+  parser.add_argument(
+    "--peak-tflops",
+    type=float,
+    default=None,
+    help="GPU bf16 dense peak, when the device kind is not known",
+  )
+  args = parser.parse_args(argv)
+  gpu = jax.default_backend() == "gpu" if args.gpu is None else args.gpu
+  if gpu and jax.default_backend() != "gpu":
+    parser.error(f"--gpu: JAX's default backend is {jax.default_backend()}, not gpu")
+  print(f"machine: {machine()}")
+  print(f"date: {time.strftime('%Y-%m-%d')}")
+  if gpu:
+    peak = args.peak_tflops * 1e12 if args.peak_tflops else None
+    run_gpu(args.variants, args.batches, args.frames, args.repeats or 10, args.budget_s, peak)
+  else:
+    run_cpu(args.variants, args.presets, args.frames, args.repeats or 3)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
