@@ -16,6 +16,17 @@ BatchNorm (MaxViT variants only, in MBConv as the reference) keeps running stati
 which also works for Swin (it has no "batch_stats"; `updates` is then empty). With
 train=True the batch statistics are taken over every frame of every video in the batch (as
 the reference, which flattens videos into frames), so only train=False is causal in time.
+On CPU, pass an "rbg" key (`jax.random.key(seed, impl="rbg")`) for "dropout" and "params":
+XLA compiles the default threefry draws much more slowly (tiny MaxViT train step: 27 s vs
+15 s of compile).
+
+bfloat16 (`dtype="bfloat16"`, float32 parameters): the per-frame encoder and TokenLearner
+compute in bfloat16 (softmax, LayerNorm and BatchNorm statistics in float32); the temporal
+stack, pooling, norm and head always in float32. Against float32 on the same parameters, the
+outputs' relative RMS error at init on random videos is ~0.03% (MaxViT) and ~3-4% (Swin,
+tested below 1% and 10%): Swin's raw-pixel patch embedding and un-normalised residual stream
+make its tokens ~100x larger, so the temporal attention (keys from the un-normalised stream)
+is near-argmax and amplifies the tokens' ~0.7% bfloat16 error.
 """
 
 import dataclasses
