@@ -27,8 +27,9 @@ test: lint
 test-slow: lint
 	$(BIN)/python -m pytest -m ''
 
+# Every benchmark at its defaults; each prints what it measured (see bench/RESULTS.md).
 bench: $(STAMP)
-	$(BIN)/python -m bench
+	for script in bench/*.py; do $(BIN)/python $$script || exit 1; done
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

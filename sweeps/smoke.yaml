@@ -8,8 +8,8 @@ data:
   data_dir: ../runs/data
   simulate:
     subsets: all
-    train: 24
-    test: 8
+    train: 16
+    test: 6
     seed: 0
     top_size: [128, 72]
     bottom_size: [160, 120]
@@ -17,7 +17,7 @@ data:
 models:
   preset: tiny
   variants:
-    maxvit: {lr: 1.0e-3}
+    maxvit: {lr: 3.0e-3}
 training:
   epochs: 3
   batch_size: 4
@@ -37,7 +37,7 @@ experiments:
         foam_single: foam_quintuple
         icosahedron_single: icosahedron_quintuple
       sizes:
-        default: [4, 8, 16]
+        default: [4, 8]
   eval:
     - train: scratch
       self: true

@@ -248,7 +248,7 @@ def _data(raw: Any, base: Path) -> DataSpec:
     if not isinstance(raw[key], str) or not raw[key]:
       raise SpecError(f"data.{key}: expected a path")
     # $VARS let one spec serve every user's copy of the real data.
-    return str(base / Path(os.path.expandvars(raw[key])).expanduser())
+    return str((base / Path(os.path.expandvars(raw[key])).expanduser()).resolve())
 
   return DataSpec(data_dir=path("data_dir"),
                   manual_dir=path("manual_dir") if "manual_dir" in raw else None,

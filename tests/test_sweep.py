@@ -1,0 +1,230 @@
+"""The sweep runner end to end on a small simulated spec: results, report,
+resume after kill -9, failed cells, locks, dry run and SLURM scripts.
+
+The sweeps run `python -m vot_jax.sweep` in subprocesses that share one
+persistent compilation cache and one data dir, so the recordings are simulated
+and built once and only the first sweep pays for compiling.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from vot_jax import spec as spec_lib
+from vot_jax import sweep
+
+SPEC = {
+  "name": "mini",
+  "data": {
+    "data_dir": "data",
+    "simulate": {
+      "subsets": ["ball_single", "ball_double", "ball_quintuple"],
+      "train": 8,
+      "test": 3,
+      "seed": 0,
+      "top_size": [64, 36],
+      "bottom_size": [160, 120],
+    },
+  },
+  "models": {"preset": "tiny", "variants": {"maxvit": {"lr": 1e-3}}},
+  "training": {"epochs": 1, "batch_size": 4, "checkpoint_every": 1},
+  "experiments": {
+    "train": [
+      {"name": "scratch", "subsets": ["ball_single", "ball_double"]},
+      {
+        "name": "finetune",
+        "from": "scratch",
+        "epochs": 1,
+        "subsets": {"ball_single": "ball_quintuple"},
+        "sizes": {"default": [4]},
+      },
+    ],
+    "eval": [
+      {
+        "train": "scratch",
+        "self": True,
+        "pairs": [["ball_single", "ball_double"], ["ball_single", "ball_quintuple"]],
+      },
+      {"train": "finetune", "self": True},
+    ],
+  },
+  "reports": ["table1", "table2", "fig5"],
+}
+RECORD_KEYS = {
+  "variant",
+  "train",
+  "test",
+  "pe",
+  "num_test_videos",
+  "checkpoint",
+  "train_seconds",
+  "eval_seconds",
+  "git_commit",
+  "data",
+}
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory):
+  base = tmp_path_factory.mktemp("sweep")
+  env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(base / "jax_cache"))
+  env.pop("XLA_FLAGS", None)
+  return {"base": base, "env": env}
+
+
+def _write_spec(directory: Path, **changes) -> Path:
+  raw = json.loads(json.dumps(SPEC))
+  raw["data"]["data_dir"] = str(directory.parent / "data")  # shared between tests
+  for key, value in changes.items():
+    raw[key] = value
+  path = directory / "spec.yaml"
+  directory.mkdir(parents=True, exist_ok=True)
+  path.write_text(yaml.safe_dump(raw))
+  return path
+
+
+def _sweep(shared, spec_path: Path, workdir: Path, *extra: str, wait: bool = True):
+  args = [sys.executable, "-m", "vot_jax.sweep", str(spec_path), "--workdir", str(workdir), *extra]
+  if not wait:
+    return subprocess.Popen(
+      args, env=shared["env"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+  return subprocess.run(args, env=shared["env"], capture_output=True, text=True, timeout=900)
+
+
+def _records(workdir: Path) -> list[dict]:
+  return [json.loads(line) for line in (workdir / "results.jsonl").read_text().splitlines()]
+
+
+def _eval_files(workdir: Path) -> dict[str, str]:
+  return {str(p.relative_to(workdir)): p.read_text() for p in (workdir / "evals").rglob("*.json")}
+
+
+def test_sweep_end_to_end_then_rerun_skips_everything(shared):
+  spec_path = _write_spec(shared["base"] / "e2e")
+  workdir = shared["base"] / "e2e" / "run"
+  first = _sweep(shared, spec_path, workdir)
+  assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+  records = _records(workdir)
+  plan = spec_lib.plan(spec_lib.load_spec(spec_path))
+  assert len(records) == len(plan.evals) == 5
+  for r in records:
+    assert set(r) >= RECORD_KEYS, set(r)
+    assert r["data"] == "simulated" and r["pe"] >= 0 and r["num_test_videos"] == 3
+  tuned = next(r for r in records if r["finetune_size"])
+  assert tuned["train"] == "ball_quintuple@4 (from ball_single)"
+  assert tuned["num_train_examples"] == 4
+  report = (workdir / "report.md").read_text()
+  assert report.startswith("# Sweep `mini`\n\n> **Simulated data.**")
+  assert "### Table I" in report and "### Table II" in report and "### Fig. 5" in report
+  pe = {(r["train_subset"], r["test"]): r["pe"] for r in records if not r["finetune_size"]}
+  own, cross = pe[("ball_double", "ball_double")], pe[("ball_single", "ball_double")]
+  assert f"| {pe[('ball_single', 'ball_single')]:.0f}/-- | {own:.0f}/{cross - own:.0f} |" in report
+  for plot in ("fig5_finetune.png", "gp_heatmap.png", "predictions_maxvit_ball_single.png"):
+    assert (workdir / "plots" / plot).stat().st_size > 1000, plot
+
+  before = _eval_files(workdir)
+  metrics = {p: p.read_text() for p in (workdir / "cells").rglob("metrics.jsonl")}
+  second = _sweep(shared, spec_path, workdir)
+  assert second.returncode == 0, second.stderr[-3000:]
+  assert _eval_files(workdir) == before  # nothing evaluated again
+  assert {p: p.read_text() for p in metrics} == metrics  # nothing trained again
+
+
+def test_kill_9_mid_sweep_loses_nothing_finished(shared):
+  spec_path = _write_spec(shared["base"] / "kill")
+  workdir = shared["base"] / "kill" / "run"
+  proc = _sweep(shared, spec_path, workdir, wait=False)
+  deadline = time.time() + 600
+  while time.time() < deadline and not list((workdir / "evals").rglob("*.json")):
+    time.sleep(0.2)
+  assert proc.poll() is None, proc.stdout.read()[-3000:]
+  os.kill(proc.pid, signal.SIGKILL)
+  proc.wait()
+  finished = _eval_files(workdir)
+  assert finished
+  rerun = _sweep(shared, spec_path, workdir)
+  assert rerun.returncode == 0, rerun.stderr[-3000:]
+  after = _eval_files(workdir)
+  assert {k: after[k] for k in finished} == finished  # finished cells were not recomputed
+  assert len(_records(workdir)) == 5
+
+
+def test_failed_cell_is_recorded_and_the_rest_goes_on(shared):
+  # 100 fine-tuning examples from a split of 8: that cell fails, the others finish.
+  raw = json.loads(json.dumps(SPEC["experiments"]))
+  raw["train"][1]["sizes"] = {"default": [4, 100]}
+  spec_path = _write_spec(shared["base"] / "fail", experiments=raw)
+  workdir = shared["base"] / "fail" / "run"
+  result = _sweep(shared, spec_path, workdir)
+  assert result.returncode == 1
+  assert "1 cell(s) failed" in result.stderr
+  failure = json.loads(
+    (workdir / "failed" / "maxvit/finetune/ball_quintuple_n100.json").read_text()
+  )
+  assert "max_train_examples=100" in failure["error"]
+  assert len(_records(workdir)) == 5  # every evaluation that did not need the failed cell
+
+
+def test_dry_run_plan_and_slurm_script(shared, tmp_path):
+  spec_path = Path(__file__).resolve().parents[1] / "sweeps" / "zero_shot.yaml"
+  out = subprocess.run(
+    [
+      sys.executable,
+      "-m",
+      "vot_jax.sweep",
+      str(spec_path),
+      "--dry-run",
+      "--only",
+      "maxvit/scratch/cube_*",
+      "--workdir",
+      str(tmp_path),
+    ],
+    env=shared["env"],
+    capture_output=True,
+    text=True,
+    timeout=600,
+  )
+  assert out.returncode == 0, out.stderr[-3000:]
+  lines = out.stdout.splitlines()
+  # 4 self-evaluations, 3 Table I zero-shots and cube -> icosahedron of Table II.
+  assert lines[0].startswith("sweep zero_shot: 4 train cells, 8 evaluations")
+  assert sum(line.startswith("train maxvit/scratch/cube_") for line in lines) == 4
+  assert "PFLOP" in lines[2] and lines[-1].startswith("total ")
+
+  script = tmp_path / "array.sbatch"
+  assert (
+    sweep.main(
+      [
+        str(spec_path),
+        "--emit-slurm",
+        str(script),
+        "--shards",
+        "6",
+        "--workdir",
+        str(tmp_path / "w"),
+      ]
+    )
+    == 0
+  )
+  text = script.read_text()
+  assert "#SBATCH --array=0-5" in text and "#SBATCH --gpus-per-node=8" in text
+  assert "--shard ${SLURM_ARRAY_TASK_ID}/6" in text
+
+
+def test_bad_spec_exits_2_naming_the_key(tmp_path, capsys):
+  path = tmp_path / "bad.yaml"
+  raw = json.loads(json.dumps(SPEC))
+  raw["training"]["epochz"] = 1
+  path.write_text(yaml.safe_dump(raw))
+  assert sweep.main([str(path)]) == 2
+  assert "training.epochz: unknown key" in capsys.readouterr().err

@@ -1,0 +1,510 @@
+"""`python -m vot_jax.sweep SPEC`: every train/eval cell of a spec, resumable.
+
+The workdir holds one training workdir per train cell (`cells/<cell id>/`, as
+`python -m vot_jax.train` makes it), one JSON file per finished evaluation
+(`evals/<eval id>.json`) and per failed cell (`failed/<cell id>.json`), and
+what is derived from them: `results.jsonl`, `report.md` and `plots/`. Every
+file is written atomically and every cell runs under a lock, so several
+processes (one machine, or a SLURM array on a shared filesystem) never run a
+cell twice, and a killed sweep loses nothing finished: rerun the same command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from vot_jax import data, evaluate, fsutil, parallel, report
+from vot_jax.models import create_model
+from vot_jax.programs import ProgramCache
+from vot_jax.spec import EvalCell, Plan, Spec, SpecError, TrainCell, load_spec, plan
+from vot_jax.train import TrainConfig, train
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+  """Where a sweep keeps everything, derived from its workdir and spec."""
+
+  workdir: Path
+  manual_dir: Path  # raw recordings (real, or simulated here)
+  data_dir: Path  # prepared TFDS records
+
+  @classmethod
+  def of(cls, spec: Spec, workdir: Path) -> Layout:
+    data_dir = Path(spec.data.data_dir)
+    if spec.data.simulate is None:
+      return cls(workdir, Path(spec.data.manual_dir), data_dir)
+    # Simulated data lives under a name fixed by its settings, so changing
+    # them never mixes old and new recordings or records.
+    settings = json.dumps(dataclasses.asdict(spec.data.simulate), sort_keys=True)
+    root = data_dir / f"simulated-{hashlib.sha256(settings.encode()).hexdigest()[:10]}"
+    return cls(workdir, root / "raw", root / "tensorflow_datasets")
+
+  def cell_dir(self, cell: TrainCell) -> Path:
+    return self.workdir / "cells" / cell.id
+
+  def eval_file(self, cell: EvalCell) -> Path:
+    return self.workdir / "evals" / f"{cell.id}.json"
+
+  def failed_file(self, cell_id: str) -> Path:
+    return self.workdir / "failed" / f"{cell_id}.json"
+
+  def lock(self, name: str) -> fsutil.FileLock:
+    return fsutil.FileLock(self.workdir / "locks" / f"{name.replace('/', '__')}.lock")
+
+
+def git_commit() -> str:
+  try:
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                          text=True, cwd=Path(__file__).parent, timeout=10,
+                          check=True).stdout.strip()
+  except (OSError, subprocess.SubprocessError):
+    return "unknown"
+
+
+# --------------------------------------------------------------------------
+# Cost estimate for --dry-run
+
+
+def _examples(spec: Spec, subset: str, split: str) -> int:
+  if spec.data.simulate is not None:
+    return spec.data.simulate.train if split == "train" else spec.data.simulate.test
+  from tfds_cloudgripper.subsets import get_subset
+
+  s = get_subset(subset)
+  return s.paper_train if split == "train" else s.paper_test
+
+
+def estimate_flops(spec: Spec, p: Plan) -> dict[str, float]:
+  """Cell id -> FLOPs, from XLA's cost analysis of one video's forward and
+  forward+backward pass at the spec's input size (one analysis per variant)."""
+  from vot_jax.models import create_model, flops_per_video
+
+  per_video = {}
+  for variant in sorted({c.variant for c in p.train}):
+    model = create_model(variant, spec.preset)
+    per_video[variant] = flops_per_video(model, model.image_size)
+  costs = {}
+  for cell in p.train:
+    n = cell.max_train_examples or _examples(spec, cell.subset, "train")
+    costs[cell.id] = per_video[cell.variant]["train"] * n * cell.epochs
+  by_id = {c.id: c for c in p.train}
+  for e in p.evals:
+    costs[e.id] = per_video[by_id[e.train].variant]["forward"] * _examples(spec, e.test, "test")
+  return costs
+
+
+def format_plan(spec: Spec, p: Plan, layout: Layout, costs: dict[str, float] | None,
+                assume_tflops: float) -> str:
+  done = {e.id for e in p.evals if layout.eval_file(e).exists()}
+  lines = [f"sweep {spec.name}: {len(p.train)} train cells, {len(p.evals)} evaluations "
+           f"({len(done)} done), workdir {layout.workdir}",
+           f"data: {'simulated' if spec.simulated else 'real'} recordings in {layout.manual_dir}"]
+
+  def cost(ident: str) -> str:
+    if costs is None:
+      return ""
+    flops = costs[ident]
+    return f"  {flops / 1e15:10.3f} PFLOP  ~{flops / (assume_tflops * 1e12) / 3600:8.2f} h"
+
+  for cell in p.train:
+    source = f"  (from {cell.source}, {cell.max_train_examples} examples)" if cell.source else ""
+    lines.append(f"train {cell.id}  {cell.epochs} epochs, lr {cell.lr:g}{source}{cost(cell.id)}")
+    for e in p.evals_of(cell.id):
+      mark = "done" if e.id in done else "todo"
+      lines.append(f"  eval [{mark}] on {e.test}{cost(e.id)}")
+  if costs is not None:
+    total = sum(costs.values())
+    lines.append(f"total {total / 1e15:.3f} PFLOP, ~{total / (assume_tflops * 1e12) / 3600:.1f} h "
+                 f"at a sustained {assume_tflops:g} TFLOP/s (--assume-tflops)")
+  return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------
+# SLURM
+
+
+def slurm_script(spec_path: Path, spec: Spec, shards: int, workdir: Path) -> str:
+  """An sbatch array script: task i runs shard i/N of the spec."""
+  s = spec.slurm
+  header = [f"#SBATCH --job-name=vot-{spec.name}", f"#SBATCH --array=0-{shards - 1}",
+            f"#SBATCH --output={workdir}/slurm/%A_%a.out",
+            "#SBATCH --nodes=1", "#SBATCH --ntasks-per-node=1"]
+  for key, flag in (("partition", "--partition"), ("account", "--account"), ("time", "--time"),
+                    ("cpus", "--cpus-per-task"), ("mem", "--mem")):
+    if key in s:
+      header.append(f"#SBATCH {flag}={s[key]}")
+  if "gpus" in s:
+    header.append(f"#SBATCH --gpus-per-node={s['gpus']}")
+  setup = s.get("setup", f"source {Path(sys.prefix) / 'bin' / 'activate'}")
+  return "\n".join([
+      "#!/bin/bash", *header, "", "set -euo pipefail", setup, f"mkdir -p {workdir}/slurm",
+      f"python -m vot_jax.sweep {spec_path.resolve()} --workdir {workdir} "
+      f"--shard ${{SLURM_ARRAY_TASK_ID}}/{shards}",
+      "", f"# When every task is done: python -m vot_jax.sweep {spec_path.resolve()} "
+      f"--workdir {workdir} --report-only", ""])
+
+
+# --------------------------------------------------------------------------
+# Running
+
+
+@dataclasses.dataclass
+class Progress:
+  """Cells done / total with an ETA from the cells finished in this run."""
+
+  total: int
+  done: int
+  bar: tqdm
+
+  def advance(self, what: str) -> None:
+    self.done += 1
+    self.bar.set_postfix_str(what, refresh=False)
+    self.bar.update(1)
+
+
+def prepare_raw(spec: Spec, layout: Layout) -> None:
+  """Makes the simulated recordings once (under a lock, marked complete at
+  the end, so a killed simulation is redone), or checks the real ones exist."""
+  if spec.data.simulate is None:
+    if not layout.manual_dir.is_dir():
+      raise SpecError(f"data.manual_dir: {layout.manual_dir} is not a directory")
+    return
+  marker = layout.manual_dir / "simulated.json"
+  if marker.exists():
+    return
+  from tfds_cloudgripper.simulate import simulate_dataset
+  from tfds_cloudgripper.subsets import get_subset
+
+  sim = spec.data.simulate
+  with layout.lock("simulate").held():
+    if marker.exists():
+      return
+    print(f"simulating {len(sim.subsets)} subsets x ({sim.train} train + {sim.test} test) "
+          f"recordings into {layout.manual_dir}", flush=True)
+    simulate_dataset(layout.manual_dir, [get_subset(s) for s in sim.subsets], sim.train,
+                     sim.test, sim.seed, top_size=sim.top_size, bottom_size=sim.bottom_size,
+                     workers=sim.workers)
+    fsutil.atomic_write_json(marker, dataclasses.asdict(sim))
+
+
+def rebuild_results(p: Plan, layout: Layout) -> list[dict]:
+  """results.jsonl from every finished evaluation of the whole spec `p`, in
+  plan order. Under a lock: two processes rebuilding at once could otherwise
+  each write a file missing the other's newest result."""
+  with layout.lock("results").held():
+    records = [r for e in p.evals if (r := fsutil.read_json(layout.eval_file(e))) is not None]
+    fsutil.atomic_write_text(layout.workdir / "results.jsonl",
+                             "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+  return records
+
+
+def write_report(spec: Spec, layout: Layout, records: list[dict]) -> Path:
+  """report.md and plots/ from the records."""
+  scratch = next((g.name for g in spec.train_groups if g.source is None), "scratch")
+  variants = tuple(spec.variants)
+  plots_dir = layout.workdir / "plots"
+  plots = []
+  if "fig5" in spec.reports and (path := report.plot_fig5(records, plots_dir / "fig5_finetune.png")):
+    plots.append(path)
+  if path := report.plot_gp_heatmap(records, scratch, variants, plots_dir / "gp_heatmap.png"):
+    plots.append(path)
+  plots += _prediction_plots(records, layout, plots_dir)
+  text = report.report_markdown(records, name=spec.name, group=scratch, variants=variants,
+                                reports=spec.reports, simulated=spec.simulated,
+                                plots=[p for p in plots if p.name != "fig5_finetune.png"])
+  return fsutil.atomic_write_text(layout.workdir / "report.md", text)
+
+
+def _prediction_plots(records: list[dict], layout: Layout, plots_dir: Path,
+                      per_plot: int = 4, max_plots: int = 3) -> list[Path]:
+  """Fig. 4-style panels for the first test videos of a few self-evaluations."""
+  chosen = [r for r in records if r["test"] == r["train_subset"]
+            and r.get("finetune_size") is None][:max_plots]
+  paths = []
+  for r in chosen:
+    saved = np.load(r["predictions"], allow_pickle=False)
+    # Evaluation runs in record order, so row i of the npz is record i of the split.
+    source = data.open_split(r["test"], "test", image_size=r["image_size"],
+                             data_dir=str(layout.data_dir), decode_bottom_video=True)
+    examples = []
+    for i in range(min(per_plot, len(saved["id"]))):
+      example = source[i]
+      ident = example["id"].decode() if isinstance(example["id"], bytes) else str(example["id"])
+      if ident != str(saved["id"][i]):
+        raise ValueError(f"{r['predictions']}: row {i} is {saved['id'][i]}, but the test split's "
+                         f"record {i} is {ident}; rerun the evaluation")
+      examples.append({"bottom_video": example["bottom_video"], "label": saved["label"][i],
+                       "pred": saved["pred"][i], "id": ident})
+    name = f"predictions_{r['variant']}_{r['test']}.png"
+    paths.append(report.plot_predictions(
+        examples, plots_dir / name, title=f"{r['variant']} trained and tested on {r['test']}"))
+  return paths
+
+
+# --------------------------------------------------------------------------
+# One cell
+
+
+def enable_compilation_cache(path: Path) -> None:
+  """JAX's persistent compilation cache: cells of the same shapes (and reruns)
+  load compiled steps instead of compiling them again. A cache the user chose
+  (JAX_COMPILATION_CACHE_DIR) wins."""
+  if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    jax.config.update("jax_compilation_cache_dir", str(path))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def train_finished(cell_dir: Path) -> bool:
+  return (cell_dir / "result.json").exists() and (cell_dir / evaluate.VARIABLES_DIR).is_dir()
+
+
+def _prepared(layout: Layout, subset: str, image_size: int) -> None:
+  """Builds a subset's records once, whichever process gets there first."""
+  with layout.lock(f"data-{subset}-{image_size}").held():
+    data.prepare(subset, image_size=image_size, data_dir=str(layout.data_dir),
+                 manual_dir=str(layout.manual_dir))
+
+
+def run_train_cell(spec: Spec, cell: TrainCell, layout: Layout,
+                   programs: ProgramCache) -> float:
+  """Trains (or resumes, or finds finished) one cell; returns its train seconds."""
+  cell_dir = layout.cell_dir(cell)
+  timing_file = cell_dir / "sweep_timing.json"
+  timing = fsutil.read_json(timing_file) or {"train_seconds": 0.0}
+  if train_finished(cell_dir):
+    return timing["train_seconds"]
+  model = create_model(cell.variant, spec.preset)
+  _prepared(layout, cell.subset, model.image_size)
+  config = TrainConfig(
+      workdir=str(cell_dir), model=cell.variant, preset=spec.preset, subset=cell.subset,
+      data_dir=str(layout.data_dir), manual_dir=str(layout.manual_dir), epochs=cell.epochs,
+      batch_size=spec.training.batch_size, seed=spec.training.seed, lr=cell.lr,
+      precision=spec.training.precision, max_train_examples=cell.max_train_examples,
+      init_from=str(layout.workdir / "cells" / cell.source) if cell.source else None,
+      checkpoint_every=spec.training.checkpoint_every, workers=spec.training.workers)
+  start = time.time()
+  train(config, programs)
+  # Time spent in earlier, interrupted runs of this cell counts too.
+  timing["train_seconds"] += time.time() - start
+  fsutil.atomic_write_json(timing_file, timing)
+  return timing["train_seconds"]
+
+
+def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layout: Layout,
+                   train_seconds: float, commit: str, progress: Progress,
+                   programs: ProgramCache) -> None:
+  """Every pending evaluation of one trained cell, its checkpoint loaded once."""
+  if not evals:
+    return
+  cell_dir = layout.cell_dir(cell)
+  result = fsutil.read_json(cell_dir / "result.json")
+  mesh = parallel.make_mesh()
+  model, variables, config = evaluate.load_trained(cell_dir, mesh)
+  for e in evals:
+    start = time.time()
+    saved = fsutil.read_json(cell_dir / "eval" / f"{e.test}.json")
+    if saved is None or e.test != cell.subset:  # training already evaluated its own subset
+      _prepared(layout, e.test, model.image_size)
+      source = data.open_split(e.test, "test", image_size=model.image_size,
+                               data_dir=str(layout.data_dir))
+      batch = evaluate.eval_batch_size(spec.training.batch_size, mesh)
+      ev = evaluate.evaluate(model, variables, source, batch, mesh,
+                             workers=spec.training.workers, programs=programs)
+      saved = evaluate.save_evaluation(ev, cell_dir / "eval", e.test,
+                                       {"subset": e.test, "trained_on": cell.subset,
+                                        "model": cell.variant, "preset": spec.preset})
+    record = {
+        "variant": cell.variant, "preset": spec.preset, "train": cell.train_label,
+        "train_subset": cell.subset, "train_group": cell.group,
+        "finetune_size": cell.max_train_examples, "source_subset": cell.source_subset,
+        "test": e.test, "pe": saved["pe"], "num_test_videos": saved["num_videos"],
+        "train_cell": cell.id, "eval_id": e.id,
+        "checkpoint": str(cell_dir / evaluate.VARIABLES_DIR),
+        "predictions": str(cell_dir / "eval" / f"{e.test}.npz"),
+        "image_size": model.image_size, "steps": result["steps"],
+        "num_train_examples": result["num_train_examples"],
+        "params_sha256": result["params_sha256"], "devices": result["devices"],
+        "train_seconds": round(train_seconds, 2),
+        "eval_seconds": round(time.time() - start, 2), "git_commit": commit,
+        "data": "simulated" if spec.simulated else "real",
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    fsutil.atomic_write_json(layout.eval_file(e), record)
+    progress.advance(e.id)
+  del config
+
+
+def run(spec: Spec, p: Plan, layout: Layout, full: Plan, *, retry_failed: bool = True) -> int:
+  """Runs every cell of `p` (a part of the spec's plan `full`) not yet done,
+  then rewrites the results and report of `full`; returns how many failed."""
+  layout.workdir.mkdir(parents=True, exist_ok=True)
+  enable_compilation_cache(layout.workdir / "jax_cache")
+  commit = git_commit()
+  programs = ProgramCache()  # every cell of one model shares its compiled step
+  prepare_raw(spec, layout)
+  total = len(p.train) + len(p.evals)
+  done = sum(layout.eval_file(e).exists() for e in p.evals)
+  done += sum(train_finished(layout.cell_dir(c)) for c in p.train)
+  progress = Progress(total, done, tqdm(total=total, initial=done, desc=f"sweep {spec.name}",
+                                        unit="cell", position=0, dynamic_ncols=True))
+  failed: set[str] = set()
+  pending = list(p.train)
+  while pending:
+    deferred = []
+    for cell in pending:
+      if cell.source in failed:
+        failed.add(cell.id)
+        _record_failure(layout, cell.id, f"skipped: its source cell {cell.source} failed")
+        continue
+      evals = [e for e in p.evals_of(cell.id) if not layout.eval_file(e).exists()]
+      if train_finished(layout.cell_dir(cell)) and not evals:
+        continue
+      if cell.source and not train_finished(layout.cell_dir(_by_id(p, cell.source))):
+        deferred.append(cell)  # its source runs in another process right now
+        continue
+      lock = layout.lock(cell.id)
+      if not lock.acquire():
+        deferred.append(cell)
+        continue
+      try:
+        if not retry_failed and layout.failed_file(cell.id).exists():
+          failed.add(cell.id)
+          continue
+        finished = train_finished(layout.cell_dir(cell))
+        seconds = run_train_cell(spec, cell, layout, programs)
+        if not finished:
+          progress.advance(cell.id)
+        run_eval_cells(spec, cell, evals, layout, seconds, commit, progress, programs)
+        layout.failed_file(cell.id).unlink(missing_ok=True)
+      except Exception as e:  # one failed cell must not stop the sweep
+        failed.add(cell.id)
+        _record_failure(layout, cell.id, f"{type(e).__name__}: {e}", traceback.format_exc())
+        tqdm.write(f"cell {cell.id} FAILED: {type(e).__name__}: {e}")
+      finally:
+        lock.release()
+      rebuild_results(full, layout)
+    if deferred and len(deferred) == len(pending):
+      time.sleep(5)  # every remaining cell is held by another process
+    pending = deferred
+  progress.bar.close()
+  write_report(spec, layout, rebuild_results(full, layout))
+  return len(failed)
+
+
+def _by_id(p: Plan, ident: str) -> TrainCell:
+  return next(c for c in p.train if c.id == ident)
+
+
+def _record_failure(layout: Layout, cell_id: str, error: str, trace: str = "") -> None:
+  fsutil.atomic_write_json(layout.failed_file(cell_id),
+                           {"cell": cell_id, "error": error, "traceback": trace,
+                            "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
+
+
+# --------------------------------------------------------------------------
+# CLI
+
+
+def default_workdir(spec_path: Path, spec: Spec) -> Path:
+  """runs/<spec name> beside the folder that holds the spec (sweeps/)."""
+  return spec_path.resolve().parent.parent / "runs" / spec.name
+
+
+def _parse_shard(text: str) -> tuple[int, int]:
+  try:
+    index, count = (int(x) for x in text.split("/"))
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"--shard {text!r}: expected i/N, e.g. 0/8") from None
+  if not 0 <= index < count:
+    raise argparse.ArgumentTypeError(f"--shard {text!r}: need 0 <= i < N")
+  return index, count
+
+
+class _QuietTfds(logging.Filter):
+  """Drops the notices tfds logs every time a custom config is opened (hundreds
+  per sweep); its warnings about the data itself still show."""
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith(("Using custom data configuration",
+                                                "Variant folder"))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  logging.getLogger("absl").addFilter(_QuietTfds())
+  parser = argparse.ArgumentParser(prog="python -m vot_jax.sweep", description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("spec", type=Path, help="a sweep spec (YAML), e.g. sweeps/zero_shot.yaml")
+  parser.add_argument("--workdir", type=Path, help="default: runs/<spec name> beside sweeps/")
+  parser.add_argument("--dry-run", action="store_true", help="print the plan and its cost")
+  parser.add_argument("--only", metavar="PATTERN",
+                      help="glob over cell ids, e.g. 'swin/*' or '*/scratch/ball_*'")
+  parser.add_argument("--shard", type=_parse_shard, metavar="i/N",
+                      help="run a deterministic slice i of N (SLURM job arrays)")
+  parser.add_argument("--emit-slurm", type=Path, metavar="FILE",
+                      help="write an sbatch array script for the spec and exit")
+  parser.add_argument("--shards", type=int, default=8, help="array size for --emit-slurm")
+  parser.add_argument("--report-only", action="store_true",
+                      help="rebuild results.jsonl, report.md and plots/ from finished cells")
+  parser.add_argument("--no-retry-failed", action="store_true",
+                      help="leave cells that failed in an earlier run failed")
+  parser.add_argument("--assume-tflops", type=float, default=100.0,
+                      help="sustained TFLOP/s for the --dry-run time estimate")
+  args = parser.parse_args(argv)
+  try:
+    spec = load_spec(args.spec)
+  except SpecError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  workdir = (args.workdir or default_workdir(args.spec, spec)).resolve()
+  layout = Layout.of(spec, workdir)
+  full = plan(spec)
+  p = full
+  if args.only:
+    p = p.only(args.only)
+    if not p.train:
+      print(f"error: --only {args.only!r} matches no cell", file=sys.stderr)
+      return 2
+  if args.shard:
+    p = p.shard(*args.shard)
+  if args.emit_slurm:
+    fsutil.atomic_write_text(args.emit_slurm, slurm_script(args.spec, spec, args.shards, workdir))
+    print(f"wrote {args.emit_slurm}: sbatch {args.emit_slurm}")
+    return 0
+  if args.dry_run:
+    costs = estimate_flops(spec, p)
+    print(format_plan(spec, p, layout, costs, args.assume_tflops))
+    return 0
+  if args.report_only:
+    records = rebuild_results(full, layout)
+    print(f"wrote {write_report(spec, layout, records)} from {len(records)} evaluations")
+    return 0
+  try:
+    failures = run(spec, p, layout, full, retry_failed=not args.no_retry_failed)
+  except SpecError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(f"results: {layout.workdir / 'results.jsonl'}\nreport:  {layout.workdir / 'report.md'}")
+  if failures:
+    print(f"{failures} cell(s) failed; see {layout.workdir / 'failed'}", file=sys.stderr)
+    return 1
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
