@@ -228,3 +228,17 @@ def test_bad_spec_exits_2_naming_the_key(tmp_path, capsys):
   path.write_text(yaml.safe_dump(raw))
   assert sweep.main([str(path)]) == 2
   assert "training.epochz: unknown key" in capsys.readouterr().err
+
+
+def test_two_processes_share_a_sweep_without_running_a_cell_twice(shared):
+  spec_path = _write_spec(shared["base"] / "pair")
+  workdir = shared["base"] / "pair" / "run"
+  procs = [_sweep(shared, spec_path, workdir, wait=False) for _ in range(2)]
+  outputs = [p.communicate(timeout=900)[0] for p in procs]
+  assert [p.returncode for p in procs] == [0, 0], [o[-2000:] for o in outputs]
+  timings = list((workdir / "cells").rglob("sweep_timing.json"))
+  assert len(timings) == 3
+  for path in timings:
+    assert len(json.loads(path.read_text())["runs"]) == 1, path  # trained by one process
+  records = _records(workdir)
+  assert len(records) == 5 and len({r["eval_id"] for r in records}) == 5

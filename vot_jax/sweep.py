@@ -17,6 +17,7 @@ import hashlib
 import json
 import logging
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -286,9 +287,9 @@ def run_train_cell(spec: Spec, cell: TrainCell, layout: Layout,
   """Trains (or resumes, or finds finished) one cell; returns its train seconds."""
   cell_dir = layout.cell_dir(cell)
   timing_file = cell_dir / "sweep_timing.json"
-  timing = fsutil.read_json(timing_file) or {"train_seconds": 0.0}
+  timing = fsutil.read_json(timing_file) or {"runs": []}
   if train_finished(cell_dir):
-    return timing["train_seconds"]
+    return sum(run["seconds"] for run in timing["runs"])
   model = create_model(cell.variant, spec.preset)
   _prepared(layout, cell.subset, model.image_size)
   config = TrainConfig(
@@ -300,10 +301,11 @@ def run_train_cell(spec: Spec, cell: TrainCell, layout: Layout,
       checkpoint_every=spec.training.checkpoint_every, workers=spec.training.workers)
   start = time.time()
   train(config, programs)
-  # Time spent in earlier, interrupted runs of this cell counts too.
-  timing["train_seconds"] += time.time() - start
+  # One entry per process that trained this cell; interrupted runs left none.
+  timing["runs"].append({"host": socket.gethostname(), "pid": os.getpid(),
+                         "seconds": round(time.time() - start, 2)})
   fsutil.atomic_write_json(timing_file, timing)
-  return timing["train_seconds"]
+  return sum(run["seconds"] for run in timing["runs"])
 
 
 def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layout: Layout,
