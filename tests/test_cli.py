@@ -14,12 +14,15 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("package, command", [("tfds_cloudgripper", "subsets"),
                                               ("tfds_cloudgripper", "simulate"),
                                               ("tfds_cloudgripper", "track"),
-                                              ("vot_jax", "demo")])
+                                              ("tfds_cloudgripper", "build"),
+                                              ("vot_jax", "demo"), ("vot_jax", "models"),
+                                              ("vot_jax", "train"), ("vot_jax", "evaluate"),
+                                              ("vot_jax", "sweep")])
 def test_help_lists_commands(package, command):
   result = _run(package, "--help")
   assert result.returncode == 0, result.stderr
   assert f"python -m {package} COMMAND" in result.stdout
-  assert command in result.stdout
+  assert f"\n  {command} " in result.stdout
 
 
 @pytest.mark.parametrize("package", ["tfds_cloudgripper", "vot_jax"])
