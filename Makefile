@@ -29,7 +29,7 @@ test-slow: lint
 
 # Every benchmark at its defaults; each prints what it measured (see bench/RESULTS.md).
 bench: $(STAMP)
-	for script in bench/*.py; do $(BIN)/python $$script || exit 1; done
+	for script in $(filter-out bench/machine.py,$(wildcard bench/*.py)); do $(BIN)/python $$script || exit 1; done
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

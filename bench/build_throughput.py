@@ -19,13 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
-import platform
 import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+from machine import cpu_description
 
 _CHILD = """
 import json, resource, sys, time
@@ -40,17 +41,6 @@ print(json.dumps({"wall_s": wall, "examples": n, "record_bytes": size,
                   "rss_self_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "rss_worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
 """
-
-
-def machine() -> str:
-  model = platform.processor() or "unknown CPU"
-  try:
-    for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-      if line.startswith("Model name"):
-        model = line.split(":", 1)[1].strip()
-  except OSError:
-    pass
-  return f"{model}, {multiprocessing.cpu_count()} cores"
 
 
 def simulate(out: Path, n_train: int, n_test: int, top: str, bottom: str) -> Path:
@@ -88,7 +78,7 @@ def main(argv=None) -> int:
   parts = set(args.parts.split(","))
   work = Path(args.work)
   cores = multiprocessing.cpu_count()
-  print(f"machine: {machine()}")
+  print(f"machine: {cpu_description()}")
 
   if "throughput" in parts:
     throughput(work, args.recordings, args.repeats, cores)

@@ -13,16 +13,14 @@ Run: .venv/bin/python bench/model_step.py [--gpu] [--variants ...] [--presets ..
 """
 
 import argparse
-import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
+from machine import cpu_description
 
 from vot_jax.models import PRESETS, VARIANTS, create_model
 
@@ -31,21 +29,6 @@ from vot_jax.models import PRESETS, VARIANTS, create_model
 REFERENCE_CPU_S = {"maxvit": 35.0, "maxvit2": 35.0, "swin": 30.0}
 # Dense bf16 peak FLOP/s by device kind substring.
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
-
-
-def machine() -> str:
-  cpu = platform.processor() or "unknown CPU"
-  try:
-    out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    cpu = next(ln.split(":", 1)[1].strip() for ln in out.splitlines() if "Model name" in ln)
-  except (OSError, subprocess.CalledProcessError, StopIteration):
-    pass
-  dev = jax.devices()[0]
-  load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-  return (
-    f"{cpu}, {os.cpu_count()} cores, load average {load} (machine shared with other jobs); "
-    f"jax {jax.__version__} on {dev.platform} ({dev.device_kind})"
-  )
 
 
 def make_step(model, batch: int, frames: int):
@@ -155,6 +138,11 @@ def run_gpu(
         f"{rate / 1e12:>8.1f} {mfu}",
         flush=True,
       )
+
+
+def machine() -> str:
+  dev = jax.devices()[0]
+  return f"{cpu_description()}; jax {jax.__version__} on {dev.platform} ({dev.device_kind})"
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -13,15 +13,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
-import platform
 import statistics
-import subprocess
 import tempfile
 import time
 
 import cv2
 import numpy as np
+from machine import cpu_description
 
 from tfds_cloudgripper import simulate, tracking
 from tfds_cloudgripper.sim import physics, render
@@ -30,16 +28,6 @@ from tfds_cloudgripper.subsets import SUBSETS
 SIZES = {"test (top 128x72, bottom 160x120)": ((128, 72), (160, 120)),
          "full (top 1280x720, bottom 640x480)": ((1280, 720), (640, 480))}
 SUBSET_NAMES = ("ball_single", "cube_triple", "icosahedron_quintuple_static")
-
-
-def machine() -> str:
-  try:
-    out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    model = next(line.split(":", 1)[1].strip() for line in out.splitlines()
-                 if line.startswith("Model name"))
-  except (OSError, subprocess.CalledProcessError, StopIteration):
-    model = platform.processor() or "unknown CPU"
-  return f"{model}, {os.cpu_count()} cores"
 
 
 def time_recordings(top, bottom, repeats: int) -> list[float]:
@@ -110,7 +98,7 @@ def main() -> int:
     unoccluded_areas(args.areas)
     return 0
   cv2.setNumThreads(1)
-  print(f"machine: {machine()}; OpenCV threads: 1; subsets {', '.join(SUBSET_NAMES)}")
+  print(f"machine: {cpu_description()}; OpenCV threads: 1; subsets {', '.join(SUBSET_NAMES)}")
   medians = {}
   for label, (top, bottom) in SIZES.items():
     times = time_recordings(top, bottom, args.repeats)

@@ -13,13 +13,13 @@ and their ratio.
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
 import jax
+from machine import cpu_description
 
 from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import get_subset
@@ -27,13 +27,6 @@ from vot_jax import data, sweep
 from vot_jax.models import create_model
 from vot_jax.programs import ProgramCache
 from vot_jax.train import TrainConfig, train
-
-
-def _cpu() -> str:
-  for line in Path("/proc/cpuinfo").read_text().splitlines():
-    if line.startswith("model name"):
-      return line.split(":", 1)[1].strip()
-  return platform.processor() or "unknown"
 
 
 def main() -> None:
@@ -65,7 +58,7 @@ def main() -> None:
   for i in range(args.repeats):  # interleaved, so load changes hit both alike
     fresh.append(cell(f"fresh{i}", None))
     reused.append(cell(f"shared{i}", shared))
-  print(f"machine: {_cpu()}, {jax.device_count()} {jax.default_backend()} device(s), "
+  print(f"machine: {cpu_description()}; {jax.device_count()} {jax.default_backend()} device(s), "
         f"jax {jax.__version__}")
   print(f"tiny {args.model}, ball_single, 16 videos x 1 epoch, batch 4, persistent cache warm")
   print(f"fresh programs per cell (baseline): median {statistics.median(fresh):.2f} s  "

@@ -11,28 +11,16 @@ against the physics positions on those videos.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
-import subprocess
 import tempfile
 import time
 
 import cv2
 import numpy as np
+from machine import cpu_description
 
 from tfds_cloudgripper import labels, simulate, tracking
 from tfds_cloudgripper.subsets import SUBSETS
-
-
-def machine() -> str:
-  try:
-    out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    model = next(line.split(":", 1)[1].strip() for line in out.splitlines()
-                 if line.startswith("Model name"))
-  except (OSError, subprocess.CalledProcessError, StopIteration):
-    model = platform.processor() or "unknown CPU"
-  return f"{model}, {os.cpu_count()} cores"
 
 
 def main() -> int:
@@ -41,7 +29,7 @@ def main() -> int:
   args = parser.parse_args()
   cv2.setNumThreads(1)
   names = ("ball_quintuple", "cube_single", "icosahedron_quintuple_static")
-  print(f"machine: {machine()}; OpenCV threads: 1; bottom 640x480, subsets {', '.join(names)}")
+  print(f"machine: {cpu_description()}; OpenCV threads: 1; bottom 640x480, subsets {', '.join(names)}")
   decode_fps, track_fps, errors = [], [], []
   with tempfile.TemporaryDirectory() as out:
     subs = [SUBSETS[n] for n in names]

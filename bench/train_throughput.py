@@ -21,31 +21,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 
 import jax
+from machine import cpu_description
 
 from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import get_subset
 from vot_jax import data, parallel, train
 from vot_jax.models import count_params, create_model
-
-
-def machine() -> str:
-  try:
-    out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    model = next(line.split(":", 1)[1].strip() for line in out.splitlines()
-                 if line.startswith("Model name"))
-  except (OSError, subprocess.CalledProcessError, StopIteration):
-    model = platform.processor() or "unknown CPU"
-  devices = jax.devices()
-  return (f"{model}, {os.cpu_count()} cores; jax {jax.__version__} {jax.default_backend()}, "
-          f"{len(devices)} x {devices[0].device_kind}")
 
 
 def windows(run_window, count: int) -> list[float]:
@@ -56,6 +43,12 @@ def windows(run_window, count: int) -> list[float]:
     run_window()
     times.append(time.perf_counter() - t)
   return times
+
+
+def machine() -> str:
+  devices = jax.devices()
+  return (f"{cpu_description()}; jax {jax.__version__} {jax.default_backend()}, "
+          f"{len(devices)} x {devices[0].device_kind}")
 
 
 def main(argv: list[str] | None = None) -> int:
