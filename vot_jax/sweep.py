@@ -168,12 +168,9 @@ def slurm_script(spec_path: Path, spec: Spec, shards: int, workdir: Path) -> str
 class Progress:
   """Cells done / total with an ETA from the cells finished in this run."""
 
-  total: int
-  done: int
   bar: tqdm
 
   def advance(self, what: str) -> None:
-    self.done += 1
     self.bar.set_postfix_str(what, refresh=False)
     self.bar.update(1)
 
@@ -363,8 +360,8 @@ def run(spec: Spec, p: Plan, layout: Layout, full: Plan, *, retry_failed: bool =
   total = len(p.train) + len(p.evals)
   done = sum(layout.eval_file(e).exists() for e in p.evals)
   done += sum(train_finished(layout.cell_dir(c)) for c in p.train)
-  progress = Progress(total, done, tqdm(total=total, initial=done, desc=f"sweep {spec.name}",
-                                        unit="cell", position=0, dynamic_ncols=True))
+  progress = Progress(tqdm(total=total, initial=done, desc=f"sweep {spec.name}",
+                               unit="cell", position=0, dynamic_ncols=True))
   failed: set[str] = set()
   pending = list(p.train)
   while pending:
