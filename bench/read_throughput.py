@@ -34,21 +34,17 @@ import grain
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from build_throughput import machine, simulate
+from build_throughput import simulate
+from machine import cpu_description
 
 from tfds_cloudgripper import build, layout
 from tfds_cloudgripper.labels import occupancy_grid, read_position_file
+from tfds_cloudgripper.tracking import read_video
 
 
 def reference_example(rec: layout.Recording) -> tuple[np.ndarray, np.ndarray]:
-  cap = cv2.VideoCapture(str(rec.top))
-  frames = []
-  while True:
-    ok, frame = cap.read()
-    if not ok:
-      break
-    frames.append(frame)
-  cap.release()
+  """What the reference loader does: decode the whole mp4, keep every 2nd frame, resize."""
+  frames = read_video(rec.top)
   video = np.stack([cv2.resize(f, (224, 224)) for f in frames[::2]])
   return video, occupancy_grid(read_position_file(rec.position), (480, 640))
 
@@ -98,7 +94,7 @@ def main(argv=None) -> int:
   args = parser.parse_args(argv)
   work = Path(args.work)
   n, w = args.recordings, args.workers
-  print(f"machine: {machine()}")
+  print(f"machine: {cpu_description()}")
   raw = simulate(work / f"full_{n}", n - max(1, n // 8), max(1, n // 8), "1280x720", "640x480")
   builder = build.build("ball_single", raw, work / f"data_{n}")
   source = builder.as_data_source("train")
