@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from vot_jax import data, parallel
+from vot_jax import data, fsutil, parallel
 from vot_jax.programs import ProgramCache, model_key
 
 VARIABLES_DIR = "variables"  # the finished run's model variables, inside a workdir
@@ -131,16 +131,8 @@ def save_evaluation(result: dict[str, Any], out_dir: str | os.PathLike, name: st
   if jax.process_index() == 0:
     np.savez(os.path.join(out_dir, f"{name}.npz"), pred=result["pred"], label=result["label"],
              id=np.asarray(result["id"], dtype=str), error=result["error"])
-    _write_json(os.path.join(out_dir, f"{name}.json"), summary)
+    fsutil.atomic_write_json(os.path.join(out_dir, f"{name}.json"), summary)
   return summary
-
-
-def _write_json(path: str, obj: Any) -> None:
-  tmp = f"{path}.tmp"
-  with open(tmp, "w") as f:
-    json.dump(obj, f, indent=2, sort_keys=True)
-    f.write("\n")
-  os.replace(tmp, path)
 
 
 def read_config(workdir: str | os.PathLike) -> dict[str, Any]:

@@ -314,7 +314,7 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
   cell_dir = layout.cell_dir(cell)
   result = fsutil.read_json(cell_dir / "result.json")
   mesh = parallel.make_mesh()
-  model, variables, config = evaluate.load_trained(cell_dir, mesh)
+  model, variables, _ = evaluate.load_trained(cell_dir, mesh)
   for e in evals:
     start = time.time()
     saved = fsutil.read_json(cell_dir / "eval" / f"{e.test}.json")
@@ -346,7 +346,6 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
     }
     fsutil.atomic_write_json(layout.eval_file(e), record)
     progress.advance(e.id)
-  del config
 
 
 def run(spec: Spec, p: Plan, layout: Layout, full: Plan, *, retry_failed: bool = True) -> int:

@@ -35,7 +35,7 @@ import numpy as np
 import optax
 import orbax.checkpoint as ocp
 
-from vot_jax import data, evaluate, parallel
+from vot_jax import data, evaluate, fsutil, parallel
 from vot_jax.programs import ProgramCache, model_key
 
 # The paper's learning rates (Adam, constant): Sec. IV and the reference code.
@@ -341,14 +341,6 @@ class EventWriter:
     self._f.close()
 
 
-def _write_json(path: str, obj: Any) -> None:
-  tmp = f"{path}.tmp"
-  with open(tmp, "w") as f:
-    json.dump(obj, f, indent=2, sort_keys=True)
-    f.write("\n")
-  os.replace(tmp, path)
-
-
 def prepare_workdir(config: TrainConfig) -> None:
   """Creates the workdir, or checks that it holds this run (refuses another unless overwrite)."""
   path = os.path.join(config.workdir, "config.json")
@@ -377,7 +369,8 @@ def prepare_workdir(config: TrainConfig) -> None:
     multihost_utils.sync_global_devices("prepare_workdir")
   if jax.process_index() == 0:
     os.makedirs(config.workdir, exist_ok=True)
-    _write_json(path, {"identity": config.identity(), "config": dataclasses.asdict(config)})
+    fsutil.atomic_write_json(path, {"identity": config.identity(),
+                                    "config": dataclasses.asdict(config)})
 
 
 def checkpoint_manager(directory: str, keep: int) -> ocp.CheckpointManager:
@@ -639,7 +632,7 @@ def _finish(config: TrainConfig, model: Any, state: TrainState, test_source: Any
   if writer is not None:
     writer.scalars(result["steps"], {"test/pe": result["pe"]})
   if jax.process_index() == 0:
-    _write_json(os.path.join(workdir, "result.json"), result)
+    fsutil.atomic_write_json(os.path.join(workdir, "result.json"), result)
   return result
 
 
