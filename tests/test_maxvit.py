@@ -105,6 +105,54 @@ def test_mbconv_batch_norm_uses_batch_statistics_only_in_training():
   assert float(jnp.abs(train_one - out[:1]).max()) > 1e-3
 
 
+def test_batch_norm_running_statistics_follow_torch():
+  # torch: running = 0.9 * running + 0.1 * batch, the variance UNBIASED (ddof=1) over the
+  # n = N*H*W values of each channel. Small maps make n/(n-1) large enough to see.
+  mb = MBConv(8, downsample=True)
+  x = jax.random.normal(jax.random.key(0), (2, 8, 8, 4)) * 3 + 1
+  variables = mb.init(jax.random.key(1), x)
+
+  @jax.jit
+  def step(variables, x):
+    inputs = {}
+
+    def record(next_fun, args, kwargs, context):
+      if context.method_name == "__call__" and (context.module.name or "").endswith("_bn"):
+        inputs[context.module.name] = args[0]
+      return next_fun(*args, **kwargs)
+
+    with nn.intercept_methods(record):
+      _, updates = mb.apply(variables, x, train=True, mutable=["batch_stats"])
+    return updates["batch_stats"], inputs
+
+  stats, inputs = step(variables, x)
+  assert sorted(inputs) == ["depthwise_bn", "expand_bn", "project_bn"]
+  for name, y in inputs.items():
+    y = np.asarray(y, np.float64)
+    assert y.shape[:3] == ((2, 8, 8) if name == "expand_bn" else (2, 4, 4))
+    np.testing.assert_allclose(stats[name]["mean"], 0.1 * y.mean((0, 1, 2)), rtol=1e-4, atol=1e-5)
+    want_var = 0.9 * 1.0 + 0.1 * y.var((0, 1, 2), ddof=1)
+    np.testing.assert_allclose(stats[name]["var"], want_var, rtol=1e-5)
+
+
+def test_batch_norm_normalises_with_the_biased_batch_variance():
+  from vot_jax.models.maxvit import BatchNorm
+
+  x = jax.random.normal(jax.random.key(0), (3, 2, 2, 4)) * 5 + 2
+  bn = BatchNorm(use_running_average=False)
+  variables = bn.init(jax.random.key(1), x)
+  assert jax.tree.map(jnp.shape, variables) == {
+    "params": {"scale": (4,), "bias": (4,)},
+    "batch_stats": {"mean": (4,), "var": (4,)},
+  }
+  out, _ = bn.apply(variables, x, mutable=["batch_stats"])
+  xs = np.asarray(x, np.float64)
+  want = (xs - xs.mean((0, 1, 2))) / np.sqrt(xs.var((0, 1, 2)) + 1e-5)
+  np.testing.assert_allclose(out, want, rtol=1e-4, atol=1e-5)
+  with pytest.raises(ValueError, match="more than 1 value per channel"):
+    bn.init(jax.random.key(1), x[:1, :1, :1])
+
+
 def test_maxvit_encoder_shape_and_bad_sizes():
   config = MaxViTConfig(stem_dim=8, dims=(8, 16), depths=(1, 2), dim_head=4, window=2)
   x = jnp.zeros((3, 32, 32, 3))

@@ -133,16 +133,48 @@ class DepthwiseConv(nn.Module):
     return depthwise_conv(x, kernel.astype(self.dtype), self.stride) + bias.astype(self.dtype)
 
 
-def batch_norm(train: bool, dtype: Dtype, param_dtype: Dtype, name: str) -> nn.BatchNorm:
-  """torch.nn.BatchNorm2d defaults: momentum 0.1 (flax: 0.9 decay), epsilon 1e-5."""
-  return nn.BatchNorm(
-    use_running_average=not train,
-    momentum=0.9,
-    epsilon=1e-5,
-    dtype=dtype,
-    param_dtype=param_dtype,
-    name=name,
-  )
+class BatchNorm(nn.Module):
+  """torch.nn.BatchNorm2d over the last (channel) axis: momentum 0.1, epsilon 1e-5.
+
+  Training normalises with the biased batch variance but, as torch, moves the running variance
+  towards the UNBIASED one, var * n / (n - 1) with n the elements per channel in the batch;
+  flax's nn.BatchNorm uses the biased one for both (1% lower at the last paper stage of a
+  2-frame batch, more on smaller batches). The variables are nn.BatchNorm's ("params"
+  scale/bias, "batch_stats" mean/var, float32), so checkpoints and parameter counts carry over.
+  Statistics are reduced in float32 whatever `dtype` is.
+  """
+
+  use_running_average: bool
+  momentum: float = 0.1
+  epsilon: float = 1e-5
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    c = x.shape[-1]
+    axes = tuple(range(x.ndim - 1))
+    ra_mean = self.variable("batch_stats", "mean", jnp.zeros, (c,), jnp.float32)
+    ra_var = self.variable("batch_stats", "var", jnp.ones, (c,), jnp.float32)
+    scale = self.param("scale", nn.initializers.ones, (c,), self.param_dtype)
+    bias = self.param("bias", nn.initializers.zeros, (c,), self.param_dtype)
+    x32 = x.astype(jnp.float32)
+    if self.use_running_average:
+      mean, var = ra_mean.value, ra_var.value
+    else:
+      n = x.size // c
+      if n < 2:
+        # torch refuses too: the unbiased variance of one value is undefined.
+        raise ValueError(f"BatchNorm: training needs more than 1 value per channel, got {x.shape}")
+      mean = x32.mean(axes)
+      var = jnp.square(x32 - mean).mean(axes)
+      # init() only creates the variables (as nn.BatchNorm): the first step starts from 0 / 1.
+      if not self.is_initializing():
+        m = self.momentum
+        ra_mean.value = (1 - m) * ra_mean.value + m * mean
+        ra_var.value = (1 - m) * ra_var.value + m * var * (n / (n - 1))
+    mul = jax.lax.rsqrt(var + self.epsilon) * scale.astype(jnp.float32)
+    return ((x32 - mean) * mul + bias.astype(jnp.float32)).astype(self.dtype)
 
 
 class SqueezeExcitation(nn.Module):
@@ -180,13 +212,13 @@ class MBConv(nn.Module):
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
     # 1x1 convolutions as Dense layers: the same map, and a faster gradient on CPU.
     y = dense(hidden, dim_in, name="expand", **kw)(x)
-    y = gelu(batch_norm(train, name="expand_bn", **kw)(y))
+    y = gelu(BatchNorm(not train, name="expand_bn", **kw)(y))
     stride = 2 if self.downsample else 1
     y = DepthwiseConv(3, stride, name="depthwise", **kw)(y)
-    y = gelu(batch_norm(train, name="depthwise_bn", **kw)(y))
+    y = gelu(BatchNorm(not train, name="depthwise_bn", **kw)(y))
     y = SqueezeExcitation(int(hidden * self.shrinkage), name="se", **kw)(y)
     y = dense(self.features, hidden, name="project", **kw)(y)
-    y = batch_norm(train, name="project_bn", **kw)(y)
+    y = BatchNorm(not train, name="project_bn", **kw)(y)
     if dim_in == self.features and not self.downsample:
       y = y + x
     return y
