@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vot_jax.models.layers import block_partition, grid_merge
 from vot_jax.models.maxvit import (
   MaxViT,
   MaxViTAttention,
@@ -67,6 +68,22 @@ def test_maxvit2_second_attention_is_merged_back_into_the_same_windows():
   config = MaxViTConfig(dims=(8,), depths=(1,), dim_head=4, window=win, second_attention="block")
   deps = dependencies(MaxViTAttention(config), (1, h, w, 8))
   np.testing.assert_array_equal(deps, _same(lambda p: (p[0] // win, p[1] // win), h, w))
+
+
+def test_reference_maxvit2_merge_permutes_the_corrected_output():
+  # The reference's MaxViT-2 computes the same windows and merges them back with the grid
+  # pattern: its output is the corrected one, block-partitioned and grid-merged.
+  h, w, win = 8, 8, 2
+  fixed = MaxViTConfig(dims=(8,), depths=(1,), dim_head=4, window=win, second_attention="block")
+  ref = MaxViTConfig(**{**fixed.__dict__, "second_merge": "grid"})
+  x = jax.random.normal(jax.random.key(0), (2, h, w, 8))
+  variables = jax.jit(MaxViTAttention(fixed).init)(jax.random.key(1), x)
+  want = grid_merge(block_partition(MaxViTAttention(fixed).apply(variables, x), win))
+  got = MaxViTAttention(ref).apply(variables, x)
+  np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+  assert float(jnp.abs(got - MaxViTAttention(fixed).apply(variables, x)).max()) > 1e-3
+  with pytest.raises(ValueError, match="second_merge"):
+    MaxViTConfig(second_merge="diagonal")
 
 
 def test_maxvit_block_then_grid_reaches_the_blocks_of_the_grid_group():

@@ -44,7 +44,7 @@ def test_zero_shot_has_every_table_cell():
   assert s.variants == {"maxvit": 1e-4, "maxvit2": 1e-4, "swin": 1e-5}
   assert len(p.train) == 3 * 18
   pairs = {(e.train.split("/")[0], e.train.split("/")[-1], e.test) for e in p.evals}
-  for variant in spec.VARIANTS:
+  for variant in s.variants:
     for obj in ("ball", "cube", "foam", "icosahedron"):
       for bg in ("double", "triple", "quintuple"):
         assert (variant, f"{obj}_single", f"{obj}_{bg}") in pairs
@@ -154,3 +154,13 @@ def test_only_keeps_what_the_matching_cells_need():
   assert [c.id for c in sub.train] == ["swin/pretrain/cube_single",
                                        "swin/finetune/cube_quintuple_n700"]
   assert [e.id for e in sub.evals] == ["swin/finetune/cube_quintuple_n700/on/cube_quintuple"]
+
+
+def test_maxvit2_ref_is_a_variant_a_spec_can_name(tmp_path):
+  path = tmp_path / "s.yaml"
+  raw = yaml.safe_load((SWEEPS / "smoke.yaml").read_text())
+  raw["models"]["variants"] = ["maxvit2_ref"]
+  path.write_text(yaml.safe_dump(raw))
+  s = spec.load_spec(path)
+  assert s.variants == {"maxvit2_ref": 1e-4}
+  assert {c.variant for c in spec.plan(s).train} == {"maxvit2_ref"}

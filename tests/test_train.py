@@ -23,6 +23,7 @@ import pytest
 from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import get_subset
 from vot_jax import train
+from vot_jax.models import VARIANTS
 
 RUN = [
   "--model",
@@ -101,6 +102,8 @@ def _result(proc: subprocess.CompletedProcess) -> dict:
 def test_config_is_validated_and_defaults_follow_the_paper(tmp_path):
   assert train.TrainConfig(workdir="w", model="maxvit").learning_rate == 1e-4
   assert train.TrainConfig(workdir="w", model="maxvit2").learning_rate == 1e-4
+  assert train.TrainConfig(workdir="w", model="maxvit2_ref").learning_rate == 1e-4
+  assert set(train.DEFAULT_LR) == set(VARIANTS)  # every model variant can be trained
   assert train.TrainConfig(workdir="w", model="swin").learning_rate == 1e-5
   assert train.TrainConfig(workdir="w", model="swin", lr=3e-4).learning_rate == 3e-4
   for bad, match in [

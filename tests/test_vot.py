@@ -15,7 +15,12 @@ from vot_jax.models import (
   flops_per_video,
 )
 
-REFERENCE_PARAMS = {"maxvit": 50_766_226, "maxvit2": 50_766_226, "swin": 48_306_644}
+REFERENCE_PARAMS = {
+  "maxvit": 50_766_226,
+  "maxvit2": 50_766_226,
+  "maxvit2_ref": 50_766_226,
+  "swin": 48_306_644,
+}
 # bfloat16 compute vs float32 on the same parameters, relative RMS error of the outputs at
 # init on random videos (measured: MaxViT ~0.03%, Swin ~3-4%; see vot.py on why Swin's is larger).
 BF16_TOLERANCE = {"maxvit": 0.01, "maxvit2": 0.01, "swin": 0.1}
@@ -137,6 +142,11 @@ def test_create_model_errors():
     create_model("swin", "tiny", windw=2)
   with pytest.raises(ValueError, match="window 4"):
     create_model("maxvit", "tiny", image_size=48)
+  with pytest.raises(ValueError, match="maxvit2_ref is defined by second_merge='grid'"):
+    create_model("maxvit2_ref", "tiny", second_merge=None)
+  with pytest.raises(ValueError, match="maxvit is defined by second_attention='grid'"):
+    create_model("maxvit", "tiny", second_attention="block")
+  assert create_model("maxvit2_ref", "tiny").spatial.second_merge == "grid"
   model = create_model("swin", "tiny", window=2, temporal_depth=1, image_size=32)
   assert model.spatial.window == 2 and model.temporal.depth == 1 and model.image_size == 32
   _, _, variables, apply = _tiny("swin")

@@ -16,7 +16,8 @@ from matplotlib.patches import Rectangle
 
 from vot_jax.evaluate import generalisation_gap
 
-VARIANT_TITLES = {"maxvit": "VOT-MaxViT", "maxvit2": "VOT-MaxViT-2", "swin": "VOT-Swin-T"}
+VARIANT_TITLES = {"maxvit": "VOT-MaxViT", "maxvit2": "VOT-MaxViT-2",
+                  "maxvit2_ref": "VOT-MaxViT-2 (reference merge)", "swin": "VOT-Swin-T"}
 TABLE1_OBJECTS = ("ball", "cube", "foam", "icosahedron")
 TABLE1_BACKGROUNDS = ("single", "double", "triple", "quintuple")
 TABLE1_SHORT = {"single": "Sig.", "double": "Dou.", "triple": "Tri.", "quintuple": "Quin.",

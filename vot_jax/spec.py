@@ -20,9 +20,9 @@ from typing import Any
 import yaml
 
 from tfds_cloudgripper.subsets import SUBSET_NAMES
+from vot_jax.models import VARIANTS
 from vot_jax.train import DEFAULT_LR  # the paper's learning rates
 
-VARIANTS = ("maxvit", "maxvit2", "swin")
 PRESETS = ("paper", "tiny")
 PRECISIONS = ("float32", "bfloat16")
 REPORTS = ("table1", "table2", "fig5")

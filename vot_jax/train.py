@@ -39,7 +39,8 @@ from vot_jax import data, evaluate, fsutil, parallel
 from vot_jax.programs import ProgramCache, model_key
 
 # The paper's learning rates (Adam, constant): Sec. IV and the reference code.
-DEFAULT_LR = {"maxvit": 1e-4, "maxvit2": 1e-4, "swin": 1e-5}
+# One per model variant (vot_jax.models.VARIANTS); maxvit2_ref is MaxViT-2 as the paper ran it.
+DEFAULT_LR = {"maxvit": 1e-4, "maxvit2": 1e-4, "maxvit2_ref": 1e-4, "swin": 1e-5}
 MODELS = tuple(DEFAULT_LR)
 PRESETS = ("paper", "tiny")
 PRECISIONS = ("float32", "bfloat16")
@@ -654,7 +655,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--batch-size", type=int, default=4, help="global batch, all devices")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--lr", type=float, default=None,
-                 help="learning rate (default: 1e-4 for maxvit/maxvit2, 1e-5 for swin)")
+                 help="learning rate (default: 1e-4 for the MaxViT variants, 1e-5 for swin)")
   p.add_argument("--schedule", choices=SCHEDULES, default="constant")
   p.add_argument("--warmup-steps", type=int, default=0, help="linear warm-up from 0")
   p.add_argument("--weight-decay", type=float, default=0.0, help="> 0 selects AdamW")

@@ -4,6 +4,12 @@ Each block: MBConv (BatchNorm, squeeze-excitation) -> block attention + MLP -> g
 block (MaxViT-2) attention + MLP. Attention has a learned relative position bias per head.
 The reference's MBConv uses BatchNorm, kept here: training updates the "batch_stats"
 collection (see vot.py).
+
+The reference's MaxViT-2 partitions its second attention as blocks but merges it back with
+the grid pattern, which permutes the pixels of the map (window (a, b), cell (i, j) lands at
+pixel (i*H/w + a, j*W/w + b)) before the next stage. `second_merge="grid"` reproduces that, so
+weights trained by the reference evaluate as they were trained; by default each partition is
+merged back with its own inverse.
 """
 
 import dataclasses
@@ -45,6 +51,9 @@ class MaxViTConfig:
   dropout: float = 0.1
   # "grid" is MaxViT; "block" is MaxViT-2 (both attentions over the same local windows).
   second_attention: str = "grid"
+  # How the second attention's windows go back into the map: None, the inverse of its own
+  # partition; "grid", as the reference's MaxViT-2 does after block attention (see above).
+  second_merge: str | None = None
 
   def __post_init__(self):
     if len(self.dims) != len(self.depths) or not self.dims:
@@ -53,6 +62,8 @@ class MaxViTConfig:
       raise ValueError(f"MaxViTConfig: dims {self.dims} must be multiples of {self.dim_head}")
     if self.second_attention not in PARTITIONS:
       raise ValueError(f"MaxViTConfig: second_attention must be one of {PARTITIONS}")
+    if self.second_merge not in (None, *PARTITIONS):
+      raise ValueError(f"MaxViTConfig: second_merge must be None or one of {PARTITIONS}")
 
   @property
   def out_dim(self) -> int:
@@ -265,23 +276,28 @@ class WindowAttention(nn.Module):
     return nn.Dropout(self.dropout, deterministic=not train)(out)
 
 
+_SPLIT = {"block": block_partition, "grid": grid_partition}
+_MERGE = {"block": block_merge, "grid": grid_merge}
+
+
 class PartitionAttention(nn.Module):
-  """Partition (block or grid) -> residual attention -> residual MLP -> merge back."""
+  """Partition (block or grid) -> residual attention -> residual MLP -> merge back (by the
+  partition's inverse unless `merge` names another pattern)."""
 
   partition: str
   window: int
   dim_head: int = 32
   dropout: float = 0.0
+  merge: str | None = None
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
   @nn.compact
   def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
-    if self.partition not in PARTITIONS:
-      raise ValueError(f"PartitionAttention: partition must be one of {PARTITIONS}")
-    split, merge = (
-      (block_partition, block_merge) if self.partition == "block" else (grid_partition, grid_merge)
-    )
+    merge_by = self.merge or self.partition
+    if self.partition not in PARTITIONS or merge_by not in PARTITIONS:
+      raise ValueError(f"PartitionAttention: partition and merge must be in {PARTITIONS}")
+    split, merge = _SPLIT[self.partition], _MERGE[merge_by]
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype, "dropout": self.dropout}
     x = split(x, self.window)
     x = x + WindowAttention(self.dim_head, name="attention", **kw)(x, train=train)
@@ -300,8 +316,11 @@ class MaxViTAttention(nn.Module):
   def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
     c = self.config
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
-    for name, partition in (("block", "block"), ("second", c.second_attention)):
-      x = PartitionAttention(partition, c.window, c.dim_head, c.dropout, name=name, **kw)(
+    for name, partition, merge in (
+      ("block", "block", None),
+      ("second", c.second_attention, c.second_merge),
+    ):
+      x = PartitionAttention(partition, c.window, c.dim_head, c.dropout, merge, name=name, **kw)(
         x, train=train
       )
     return x

@@ -43,7 +43,10 @@ from vot_jax.models.swin import Swin, SwinConfig
 from vot_jax.models.temporal import TemporalConfig, TemporalTransformer
 from vot_jax.models.token_learner import TokenLearner
 
-VARIANTS = ("maxvit", "maxvit2", "swin")
+# "maxvit2_ref" is MaxViT-2 as the reference runs it (its second attention merged back with
+# the grid pattern, see maxvit.py): for the authors' MaxViT-2 weights and the paper's column as
+# the paper ran it. "maxvit2" is the corrected one.
+VARIANTS = ("maxvit", "maxvit2", "maxvit2_ref", "swin")
 PRESETS = ("paper", "tiny")
 GRID = (12, 16)
 
@@ -115,6 +118,11 @@ _CONFIGS: dict[tuple[str, str], dict[str, Any]] = {
     "spatial": MaxViTConfig(second_attention="block"),
     "temporal": _TEMPORAL_PAPER,
   },
+  ("maxvit2_ref", "paper"): {
+    "image_size": 224,
+    "spatial": MaxViTConfig(second_attention="block", second_merge="grid"),
+    "temporal": _TEMPORAL_PAPER,
+  },
   ("swin", "paper"): {"image_size": 224, "spatial": SwinConfig(), "temporal": _TEMPORAL_PAPER},
   ("maxvit", "tiny"): {"image_size": 64, "spatial": _MAXVIT_TINY, "temporal": _TEMPORAL_TINY},
   ("maxvit2", "tiny"): {
@@ -122,9 +130,20 @@ _CONFIGS: dict[tuple[str, str], dict[str, Any]] = {
     "spatial": dataclasses.replace(_MAXVIT_TINY, second_attention="block"),
     "temporal": _TEMPORAL_TINY,
   },
+  ("maxvit2_ref", "tiny"): {
+    "image_size": 64,
+    "spatial": dataclasses.replace(_MAXVIT_TINY, second_attention="block", second_merge="grid"),
+    "temporal": _TEMPORAL_TINY,
+  },
   ("swin", "tiny"): {"image_size": 64, "spatial": _SWIN_TINY, "temporal": _TEMPORAL_TINY},
 }
 
+# The encoder fields that make a MaxViT variant what it is: overrides may not change them.
+_DEFINING = {
+  "maxvit": {"second_attention": "grid", "second_merge": None},
+  "maxvit2": {"second_attention": "block", "second_merge": None},
+  "maxvit2_ref": {"second_attention": "block", "second_merge": "grid"},
+}
 _TOP_LEVEL = ("image_size", "num_tokens", "token_learner_ff_mult", "dtype", "param_dtype")
 _TEMPORAL_PREFIX = "temporal_"
 
@@ -140,7 +159,7 @@ def allowed_overrides(variant: str) -> tuple[str, ...]:
 
 
 def create_model(variant: str, preset: str = "paper", **overrides: Any) -> VOT:
-  """The VOT model `variant` ("maxvit", "maxvit2", "swin") at `preset` ("paper", "tiny").
+  """The VOT model `variant` (one of VARIANTS) at `preset` ("paper", "tiny").
 
   Overrides replace single sizes, e.g. `create_model("swin", "tiny", dtype="bfloat16",
   window=2, temporal_depth=1)`: top-level fields, encoder config fields, and temporal config
@@ -160,8 +179,13 @@ def create_model(variant: str, preset: str = "paper", **overrides: Any) -> VOT:
   temporal = {
     k[len(_TEMPORAL_PREFIX) :]: v for k, v in overrides.items() if k.startswith(_TEMPORAL_PREFIX)
   }
-  if variant == "maxvit2" and spatial.get("second_attention", "block") != "block":
-    raise ValueError("create_model: maxvit2 is defined by second_attention='block'")
+  defining = _DEFINING.get(variant, {})
+  clash = sorted(k for k in defining if k in spatial and spatial[k] != defining[k])
+  if clash:
+    raise ValueError(
+      f"create_model: {variant} is defined by "
+      + ", ".join(f"{k}={defining[k]!r}" for k in clash)
+    )
   cfg["spatial"] = dataclasses.replace(cfg["spatial"], **spatial)
   cfg["temporal"] = dataclasses.replace(cfg["temporal"], **temporal)
   cfg.update({k: v for k, v in overrides.items() if k in _TOP_LEVEL})
