@@ -317,6 +317,32 @@ def test_yaml_folder_map_points_a_config_at_other_folder_names(raw, tmp_path):
   assert (ex["object"], ex["background"]) == (b"RedBalls", b"Alone")
 
 
+def test_folder_map_from_the_environment_is_part_of_the_build_identity(raw, tmp_path,
+                                                                       monkeypatch):
+  root = tmp_path / "raw"
+  shutil.copytree(raw / "Ball/Single", root / "Ball/Single")
+  shutil.copytree(raw / "Ball/Single", root / "RedBalls/Alone")
+  monkeypatch.delenv(layout.FOLDER_MAP_ENV, raising=False)
+  plain = _build(_config(), root, tmp_path / "data")
+  assert next(iter(_examples(plain, "train").values()))["object"] == b"Ball"
+  spec = tmp_path / "map.yaml"
+  spec.write_text("ball_single: RedBalls/Alone\n")
+  monkeypatch.setenv(layout.FOLDER_MAP_ENV, str(spec))
+  # Named exactly as with an explicit folder_map, however the config is given.
+  explicit = build_lib.make_config("ball_single", folder_map=str(spec)).name
+  assert tfds.builder("cloudgripper_push/ball_single").builder_config.name == explicit
+  assert Builder(config=build_lib.make_config("ball_single", image_size=16)).builder_config.name \
+      == build_lib.config_name("ball_single", image_size=16, folder_map=str(spec))
+  # Not the records built without the map: a new build, from the mapped folders.
+  mapped = _build(_config(), root, tmp_path / "data")
+  assert mapped.builder_config.name.startswith("ball_single_test_m")
+  assert mapped.builder_config.folder_map == str(spec)
+  assert next(iter(_examples(mapped, "train").values()))["object"] == b"RedBalls"
+  monkeypatch.setenv(layout.FOLDER_MAP_ENV, str(tmp_path / "missing.yaml"))
+  with pytest.raises(layout.LayoutError, match=layout.FOLDER_MAP_ENV):
+    tfds.builder("cloudgripper_push/ball_single")
+
+
 def test_build_cli_builds_then_reuses(raw, tmp_path, capsys):
   argv = ["--subset", "ball_single", "--manual-dir", str(raw), "--data-dir", str(tmp_path),
           "--image-size", "8", "--workers", "1"]

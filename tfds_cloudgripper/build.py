@@ -11,7 +11,6 @@ builds at different frame sizes live side by side in one data_dir.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import sys
 from collections.abc import Sequence
@@ -20,35 +19,13 @@ from pathlib import Path
 import tensorflow_datasets as tfds
 
 from tfds_cloudgripper import layout
-from tfds_cloudgripper.cloudgripper_push import Builder, CloudgripperPushConfig
+from tfds_cloudgripper.cloudgripper_push import Builder, CloudgripperPushConfig, config_name
 from tfds_cloudgripper.cloudgripper_push.decode import LABEL_SOURCES
-from tfds_cloudgripper.subsets import SUBSET_NAMES, get_subset
+from tfds_cloudgripper.subsets import SUBSET_NAMES
 
 FILE_FORMATS = ("array_record", "tfrecord")
 
-# Config fields and their tag in a config name.
-_NAME_TAGS = {"image_size": "s", "frame_stride": "f", "bottom_preview_size": "p",
-              "jpeg_quality": "q", "label_source": "l", "folder_map": "m",
-              "max_skipped_fraction": "k", "recordings_per_shard": "r"}
 _DEFAULTS = CloudgripperPushConfig(name=SUBSET_NAMES[0])
-
-
-def _tag_value(field: str, value) -> str:
-  if field == "bottom_preview_size":
-    return "x".join(str(v) for v in value)
-  if field == "folder_map":  # the file's content decides which folders feed the subset
-    with open(value, "rb") as f:
-      return hashlib.sha256(f.read()).hexdigest()[:8]
-  return str(value)
-
-
-def config_name(subset: str, **settings) -> str:
-  """`subset` at default settings, else e.g. `ball_single_s32_ltracker`."""
-  get_subset(subset)
-  tags = [f"{tag}{_tag_value(field, settings[field])}" for field, tag in _NAME_TAGS.items()
-          if settings.get(field) is not None
-          and settings[field] != getattr(_DEFAULTS, field)]
-  return "_".join([subset, *tags])
 
 
 def make_config(subset: str, **settings) -> CloudgripperPushConfig | str:

@@ -121,9 +121,15 @@ def load_folder_map(path: str | os.PathLike) -> dict[str, tuple[str, ...]]:
   return folder_map
 
 
+def folder_map_path(path: str | os.PathLike | None = None) -> str | None:
+  """The folder-map file in effect: `path`, else $CLOUDGRIPPER_FOLDER_MAP, else None (default)."""
+  path = path or os.environ.get(FOLDER_MAP_ENV) or None
+  return None if path is None else os.fspath(path)
+
+
 def resolve_folder_map(path: str | os.PathLike | None = None) -> dict[str, tuple[str, ...]]:
   """The YAML file at `path`, else at $CLOUDGRIPPER_FOLDER_MAP, else the default."""
-  path = path or os.environ.get(FOLDER_MAP_ENV) or None
+  path = folder_map_path(path)
   return default_folder_map() if path is None else load_folder_map(path)
 
 

@@ -4,6 +4,7 @@ from tfds_cloudgripper.cloudgripper_push.cloudgripper_push_dataset_builder impor
     Builder,
     BuildError,
     CloudgripperPushConfig,
+    config_name,
 )
 
-__all__ = ["BuildError", "Builder", "CloudgripperPushConfig"]
+__all__ = ["BuildError", "Builder", "CloudgripperPushConfig", "config_name"]

@@ -26,6 +26,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
+import hashlib
 import json
 import multiprocessing
 from collections.abc import Iterator
@@ -92,7 +93,8 @@ class CloudgripperPushConfig(tfds.core.BuilderConfig):
       skipped), "tracker" (the colour tracker on the bottom video) or "auto"
       (the Position file where there is one, the tracker elsewhere).
     folder_map: YAML file mapping subsets to raw folders (see layout.py); None
-      reads $CLOUDGRIPPER_FOLDER_MAP, else the default aliases.
+      reads $CLOUDGRIPPER_FOLDER_MAP, else the default aliases. A map from the
+      environment names the config as an explicit one does (`pin_folder_map`).
     max_skipped_fraction: fail the build if more than this fraction of the
       recordings had to be skipped.
     recordings_per_shard: recordings per record file; one shard's examples
@@ -142,6 +144,54 @@ class CloudgripperPushConfig(tfds.core.BuilderConfig):
         label_source=self.label_source, color=subset.color, object_name=subset.object)
 
 
+# Config fields and their tag in a config name.
+_NAME_TAGS = {"image_size": "s", "frame_stride": "f", "bottom_preview_size": "p",
+              "jpeg_quality": "q", "label_source": "l", "folder_map": "m",
+              "max_skipped_fraction": "k", "recordings_per_shard": "r"}
+_DEFAULTS = CloudgripperPushConfig(name=SUBSET_NAMES[0])
+
+
+def _tag_value(field: str, value) -> str:
+  if field == "bottom_preview_size":
+    return "x".join(str(v) for v in value)
+  if field == "folder_map":  # the file's content decides which folders feed the subset
+    try:
+      content = epath.Path(value).read_bytes()
+    except OSError as e:
+      raise layout.LayoutError(
+          f"{value}: cannot read folder map (config folder_map or "
+          f"${layout.FOLDER_MAP_ENV}): {e}") from e
+    return hashlib.sha256(content).hexdigest()[:8]
+  return str(value)
+
+
+def config_name(subset: str, **settings) -> str:
+  """`subset` at default settings, else e.g. `ball_single_s32_ltracker`."""
+  get_subset(subset)
+  tags = [f"{tag}{_tag_value(field, settings[field])}" for field, tag in _NAME_TAGS.items()
+          if settings.get(field) is not None
+          and settings[field] != getattr(_DEFAULTS, field)]
+  return "_".join([subset, *tags])
+
+
+def pin_folder_map(config: CloudgripperPushConfig) -> CloudgripperPushConfig:
+  """`config`, or, when it names no folder map and $CLOUDGRIPPER_FOLDER_MAP is set, a copy
+  that names that file and is named as if it had been given explicitly.
+
+  The map decides which recordings a build holds, so it is part of the build's identity:
+  records built under one map are never reused under another (or under none).
+  """
+  path = layout.folder_map_path(config.folder_map)
+  if config.folder_map is not None or path is None:
+    return config
+  settings = {field: getattr(config, field) for field in _NAME_TAGS}
+  if config.name == config_name(config.subset, **settings):
+    name = config_name(config.subset, **{**settings, "folder_map": path})
+  else:  # a name of the user's own: tag it the same way, at the end
+    name = f"{config.name}_{_NAME_TAGS['folder_map']}{_tag_value('folder_map', path)}"
+  return dataclasses.replace(config, name=name, folder_map=path)
+
+
 class Builder(tfds.core.ShardBasedBuilder):
   """CloudGripper-Push-1K: top-camera videos of planar pushing -> trajectory grid."""
 
@@ -157,6 +207,13 @@ class Builder(tfds.core.ShardBasedBuilder):
       raise ValueError(f"num_workers must be >= 0, got {num_workers}")
     self._num_workers = num_workers
     super().__init__(**kwargs)
+
+  def _create_builder_config(self, builder_config, version):
+    # Every way of naming a config (tfds.builder("cloudgripper_push/NAME"), tfds.load, a
+    # CloudgripperPushConfig) passes here, so this is the one place the environment's folder
+    # map enters the config and its name.
+    config = super()._create_builder_config(builder_config, version)
+    return None if config is None else pin_folder_map(config)
 
   def _info(self) -> tfds.core.DatasetInfo:
     cfg = self.builder_config
