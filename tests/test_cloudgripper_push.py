@@ -108,6 +108,23 @@ def test_default_config_features():
                            "id", "object", "background", "session", "robot"}
 
 
+def test_card_and_feature_doc_say_whose_occlusion_threshold_each_object_uses():
+  # The card's table and every config's feature doc follow the one table in tracking.py.
+  card = (ROOT / "tfds_cloudgripper/cloudgripper_push/README.md").read_text()
+  rows = {}
+  for line in card.splitlines():
+    cells = [c.strip() for c in line.strip().strip("|").split("|")]
+    if line.strip().startswith("|") and len(cells) == 3:
+      rows[cells[0].split()[0]] = cells[1:]
+  for obj, threshold in tracking.OCCLUSION_THRESHOLDS.items():
+    assert rows.get(obj) == [f"{threshold.px:.0f}", tracking.THRESHOLD_SOURCES[threshold.source]]
+  for subset in SUBSET_NAMES:
+    threshold = tracking.OCCLUSION_THRESHOLDS[get_subset(subset).object]
+    doc = Builder(config=subset).info.features["occlusion_rate"].doc.desc
+    assert doc.endswith(threshold.describe()), (subset, doc)
+  assert "measured on its simulator" in tracking.OCCLUSION_THRESHOLDS["cube"].describe()
+
+
 @pytest.mark.parametrize("field,value,problem", [
     ("subset", "ball_sngle", "unknown subset"),
     ("image_size", 0, "image_size"),

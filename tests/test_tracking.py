@@ -164,6 +164,11 @@ def test_occlusion_rate_rises_when_the_gripper_covers_the_target():
 def test_occlusion_threshold_scales_with_frame_area():
   assert tracking.occlusion_threshold("ball", (720, 1280)) == 7000.0
   assert tracking.occlusion_threshold("foam", (360, 640, 3)) == 2500.0
+  # Only the ball's and the foam's are the authors' (REFERENCE: 7000 Ball, 10000 Foam).
+  authors = {o: t.px for o, t in tracking.OCCLUSION_THRESHOLDS.items() if t.source == "authors"}
+  assert authors == {"ball": 7000.0, "foam": 10000.0}
+  with pytest.raises(ValueError, match="source"):
+    tracking.OcclusionThreshold(1.0, "folklore")
   with pytest.raises(ValueError, match="no occlusion threshold"):
     tracking.occlusion_threshold("teapot", (720, 1280))
   with pytest.raises(ValueError, match="threshold_px or object_name"):

@@ -1,12 +1,15 @@
-"""Colour tracker for the bottom camera, and the authors' occlusion rate for the top camera.
+"""Colour tracker for the bottom camera, and the occlusion rate of the target in the top camera.
 
 Per bottom frame: HSV threshold for the target colour (red wraps around hue 0),
 keep the largest connected blob, report its centroid as (row, col). Frames
 where the target is not found are filled by linear interpolation from the
 nearest found frames and reported in `TrackResult.missing`.
 
-Occlusion rate (the authors' definition): per top frame the target-colour
-pixel area a_t of the HSV mask; rate = 1 - mean_t(clip(a_t / threshold, 0, 1)).
+Occlusion rate (the authors' formula): per top frame the target-colour pixel
+area a_t of the HSV mask; rate = 1 - mean_t(clip(a_t / threshold, 0, 1)). The
+thresholds for the ball and the foam are the authors'; the authors give none
+for the cube and the icosahedron, whose thresholds are this project's,
+measured on its simulator (`OCCLUSION_THRESHOLDS` says which is which).
 """
 
 from __future__ import annotations
@@ -54,19 +57,39 @@ COLOR_RANGES: Mapping[str, tuple[HsvRange, ...]] = types.MappingProxyType({
     "blue": (HsvRange(100, 125, 110, 255, 50, 255),),
 })
 
-# Unoccluded target area in a full-resolution (1280x720) top frame, per object:
-# 7000 (Ball) and 10000 (Foam) are the authors'. The authors' script has none
-# for the cube and the icosahedron; theirs is the simulator's unoccluded area
-# of the target at the far end of the plate (the 5th percentile over frames
-# rendered without the gripper, decoded from mp4v: cube 18506, icosahedron
-# 10855, rounded down; the ball's is 11573; `bench/simulate_throughput.py
-# --areas 4`), so a fully visible object reads about 0.
-# The green ball is a Ball.
-OCCLUSION_THRESHOLDS_PX: Mapping[str, float] = types.MappingProxyType({
-    "ball": 7000.0,
-    "foam": 10000.0,
-    "cube": 18000.0,
-    "icosahedron": 10500.0,
+THRESHOLD_SOURCES: Mapping[str, str] = types.MappingProxyType({
+    "authors": "the authors' (their calculate_occlu_rate.py)",
+    "simulator": "this project's, measured on its simulator; the authors give none",
+})
+
+
+@dataclasses.dataclass(frozen=True)
+class OcclusionThreshold:
+  """Unoccluded target area (px) in a full-resolution (1280x720) top frame, and its source."""
+
+  px: float
+  source: str  # a key of THRESHOLD_SOURCES
+
+  def __post_init__(self):
+    if self.source not in THRESHOLD_SOURCES:
+      raise ValueError(f"threshold source must be one of {tuple(THRESHOLD_SOURCES)}")
+
+  def describe(self) -> str:
+    return f"{self.px:.0f} px at 1280x720, {THRESHOLD_SOURCES[self.source]}"
+
+
+# 7000 (Ball) and 10000 (Foam) are the authors'. Their script has none for the
+# cube and the icosahedron; these are the simulator's unoccluded area of the
+# target at the far end of the plate (the 5th percentile over frames rendered
+# without the gripper, decoded from mp4v: cube 18506, icosahedron 10855,
+# rounded down; the ball's is 11573; `bench/simulate_throughput.py --areas 4`),
+# so a fully visible object reads about 0. The green ball is a Ball.
+# The dataset card's threshold table must say the same (tests/test_cloudgripper_push.py).
+OCCLUSION_THRESHOLDS: Mapping[str, OcclusionThreshold] = types.MappingProxyType({
+    "ball": OcclusionThreshold(7000.0, "authors"),
+    "foam": OcclusionThreshold(10000.0, "authors"),
+    "cube": OcclusionThreshold(18000.0, "simulator"),
+    "icosahedron": OcclusionThreshold(10500.0, "simulator"),
 })
 _FULL_AREA = 1280 * 720
 
@@ -171,11 +194,11 @@ def track_video(path: str | Path, color: str, ranges=None) -> TrackResult:
 
 def occlusion_threshold(object_name: str, frame_shape: Sequence[int]) -> float:
   """Unoccluded-area threshold (px) for `object_name`, scaled to a (H, W, ...) frame."""
-  if object_name not in OCCLUSION_THRESHOLDS_PX:
+  if object_name not in OCCLUSION_THRESHOLDS:
     raise ValueError(f"no occlusion threshold for object {object_name!r}; known: "
-                     f"{', '.join(OCCLUSION_THRESHOLDS_PX)}")
+                     f"{', '.join(OCCLUSION_THRESHOLDS)}")
   h, w = frame_shape[0], frame_shape[1]
-  return OCCLUSION_THRESHOLDS_PX[object_name] * (h * w) / _FULL_AREA
+  return OCCLUSION_THRESHOLDS[object_name].px * (h * w) / _FULL_AREA
 
 
 def occlusion_rates(top_frames_bgr: np.ndarray, color: str, threshold_px: float | None = None,
@@ -189,7 +212,7 @@ def occlusion_rates(top_frames_bgr: np.ndarray, color: str, threshold_px: float 
   if threshold_px is None:
     if object_name is None:
       raise ValueError("give threshold_px or object_name (one of "
-                       f"{', '.join(OCCLUSION_THRESHOLDS_PX)})")
+                       f"{', '.join(OCCLUSION_THRESHOLDS)})")
     threshold_px = occlusion_threshold(object_name, frames.shape[1:])
   if threshold_px <= 0:
     raise ValueError(f"threshold_px must be positive, got {threshold_px}")
@@ -200,7 +223,8 @@ def occlusion_rates(top_frames_bgr: np.ndarray, color: str, threshold_px: float 
 
 def occlusion_rate(top_frames_bgr: np.ndarray, color: str, threshold_px: float | None = None,
                    object_name: str | None = None, ranges=None) -> float:
-  """The authors' occlusion rate of one top video: the mean of `occlusion_rates`."""
+  """Occlusion rate of one top video, the mean of `occlusion_rates` (the authors' formula;
+  whose threshold it uses: `OCCLUSION_THRESHOLDS`)."""
   return float(occlusion_rates(top_frames_bgr, color, threshold_px, object_name, ranges).mean())
 
 

@@ -38,7 +38,7 @@ import tensorflow_datasets as tfds
 from absl import logging
 from etils import epath
 
-from tfds_cloudgripper import layout
+from tfds_cloudgripper import layout, tracking
 from tfds_cloudgripper.cloudgripper_push import decode
 from tfds_cloudgripper.cloudgripper_push.features import frames_feature
 from tfds_cloudgripper.labels import GRID_HW
@@ -144,6 +144,14 @@ class CloudgripperPushConfig(tfds.core.BuilderConfig):
         label_source=self.label_source, color=subset.color, object_name=subset.object)
 
 
+def occlusion_rate_doc(subset: str) -> str:
+  """The `occlusion_rate` feature's doc: the formula is the authors', the threshold may not be."""
+  threshold = tracking.OCCLUSION_THRESHOLDS[get_subset(subset).object]
+  return ("occlusion of the target in the top video, 1 - mean over frames of "
+          "clip(target-colour area / threshold, 0, 1) (the authors' formula); threshold "
+          f"{threshold.describe()}")
+
+
 # Config fields and their tag in a config name.
 _NAME_TAGS = {"image_size": "s", "frame_stride": "f", "bottom_preview_size": "p",
               "jpeg_quality": "q", "label_source": "l", "folder_map": "m",
@@ -232,7 +240,7 @@ class Builder(tfds.core.ShardBasedBuilder):
             shape=GRID_HW, dtype=np.float32,
             doc="occupancy grid of every second trajectory point, 12 rows x 16 cols"),
         "occlusion_rate": tfds.features.Scalar(
-            dtype=np.float32, doc="authors' occlusion rate of the target in the top video"),
+            dtype=np.float32, doc=occlusion_rate_doc(cfg.subset)),
         "id": tfds.features.Text(doc="top video path relative to the manual dir"),
         "object": tfds.features.Text(doc="object folder, e.g. Ball"),
         "background": tfds.features.Text(doc="background folder, e.g. Single"),
