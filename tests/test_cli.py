@@ -17,7 +17,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
                                               ("tfds_cloudgripper", "build"),
                                               ("vot_jax", "demo"), ("vot_jax", "models"),
                                               ("vot_jax", "train"), ("vot_jax", "evaluate"),
-                                              ("vot_jax", "sweep")])
+                                              ("vot_jax", "sweep"), ("vot_jax", "import-torch")])
 def test_help_lists_commands(package, command):
   result = _run(package, "--help")
   assert result.returncode == 0, result.stderr

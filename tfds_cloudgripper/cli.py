@@ -12,9 +12,10 @@ def dispatch(prog: str, commands: Mapping[str, tuple[str, str]],
   """Runs `commands[argv[0]]`: a (module, description) pair; the module's
   `main(argv)` gets the remaining arguments. No command or --help lists them."""
   argv = list(sys.argv[1:] if argv is None else argv)
+  width = max(10, *map(len, commands))
   usage = "\n".join(
       [f"usage: {prog} COMMAND [ARGS]", "", "commands:"]
-      + [f"  {name:10s} {desc}" for name, (_, desc) in commands.items()]
+      + [f"  {name:{width}s} {desc}" for name, (_, desc) in commands.items()]
       + ["", f"`{prog} COMMAND --help` describes each one."])
   if not argv or argv[0] in ("-h", "--help"):
     print(usage)

@@ -11,6 +11,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "models": ("vot_jax.models.__main__", "parameters and GFLOPs of each variant and preset"),
     "train": ("vot_jax.train", "train one model on one sub-dataset (resumable)"),
     "evaluate": ("vot_jax.evaluate", "PE of a trained run on a test split"),
+    "import-torch": ("vot_jax.models.import_torch",
+                     "a workdir holding the authors' PyTorch weights, evaluable as a run"),
     "sweep": ("vot_jax.sweep", "run a sweep spec's train/eval cells and write its report"),
 }
 
