@@ -307,7 +307,8 @@ def main() -> int:
   p.add_argument("--warmup", type=int, default=1, help="untimed runs of each first")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--no-timing", action="store_true", help="parity only")
-  p.add_argument("--no-results", action="store_true", help="do not touch bench/RESULTS.md")
+  p.add_argument("--no-results", action="store_true",
+                 help="do not replace this benchmark's section of bench/RESULTS.md")
   p.add_argument("--write-fixture", type=Path, default=None,
                  help="write the test fixture (names, shapes, small-model logits) and exit")
   args = p.parse_args()
@@ -330,7 +331,10 @@ def main() -> int:
     if "corrected_maxvit2_logits" in r:
       line += f"; corrected maxvit2 on these weights: {r['corrected_maxvit2_logits']:.2e}"
     print(line, flush=True)
-    cells = [variant, f"{r['logits']:.1e}", f"{worst} {r['stages'][worst]:.1e}"]
+    name = variant if r["model"] == variant else f"{variant} (as {r['model']})"
+    if "corrected_maxvit2_logits" in r:
+      name += f"; corrected maxvit2 on its weights: {r['corrected_maxvit2_logits']:.1e}"
+    cells = [name, f"{r['logits']:.1e}", f"{worst} {r['stages'][worst]:.1e}"]
     if not args.no_timing:
       t = time_both(vot, variant, args.frames, args.runs, args.warmup, args.seed)
       ref_s, ours_s = statistics.median(t["reference"]), statistics.median(t["vot_jax"])
@@ -342,11 +346,15 @@ def main() -> int:
     else:
       cells += ["", "", ""]
     rows.append("| " + " | ".join(cells) + " |")
-  if not args.no_results and not args.no_timing:
+  if not args.no_results:
+    command = " ".join(["python bench/reference_parity.py REF_DIR", *sys.argv[2:]])
+    timing = ("timing not run" if args.no_timing else
+              f"forward + backward in training mode, median of {args.runs} after "
+              f"{args.warmup} warm-up, alternating")
     header = (f"{datetime.date.today()}, {machine}; torch {torch.__version__}, jax "
-              f"{jax.__version__}, float32, one video of {args.frames} x 224 x 224, forward + "
-              f"backward in training mode, median of {args.runs} after {args.warmup} warm-up, "
-              f"alternating.\n\n`python bench/reference_parity.py REF_DIR --runs {args.runs}`")
+              f"{jax.__version__}, float32, one video of {args.frames} x 224 x 224; parity on "
+              f"randomised reference weights (eval mode, max |ours - reference| / max "
+              f"|reference|); {timing}.\n\n`{command}`")
     write_results(rows, header)
   return 0
 
