@@ -389,13 +389,17 @@ def _project_shapes(model: VOT, params: list[_Param]) -> dict[tuple[str, ...], A
   return shapes
 
 
-def reference_shapes(model: VOT) -> dict[str, tuple[int, ...]]:
-  """The reference state_dict's names and shapes for a model of `model`'s sizes."""
-  params, checked = _rules(model)
-  shapes = _project_shapes(model, params)
+def _reference_shapes(params: list[_Param], checked: list[_Checked],
+                      shapes: Mapping[tuple[str, ...], Any]) -> dict[str, tuple[int, ...]]:
   out = {p.ref: p.to_reference(np.zeros(shapes[p.path].shape, np.float32)).shape for p in params}
   out.update({c.ref: c.value.shape for c in checked})
   return out
+
+
+def reference_shapes(model: VOT) -> dict[str, tuple[int, ...]]:
+  """The reference state_dict's names and shapes for a model of `model`'s sizes."""
+  params, checked = _rules(model)
+  return _reference_shapes(params, checked, _project_shapes(model, params))
 
 
 def import_torch(
@@ -415,7 +419,8 @@ def import_torch(
   if state and all(k.startswith(_DDP_PREFIX) for k in state):
     state = {k[len(_DDP_PREFIX) :]: v for k, v in state.items()}
   params, checked = _rules(model)
-  want = reference_shapes(model)
+  shapes = _project_shapes(model, params)
+  want = _reference_shapes(params, checked, shapes)
   problems = [f"unknown key {k!r} {state[k].shape}" for k in sorted(set(state) - set(want))]
   problems += [f"missing key {k!r} {want[k]}" for k in want if k not in state]
   problems += [
@@ -433,7 +438,6 @@ def import_torch(
       f"import_torch({variant}): the state_dict does not fit the reference's {variant} "
       f"({len(problems)} problems):\n  " + "\n  ".join(problems)
     )
-  shapes = _project_shapes(model, params)
   leaves = {
     p.path: np.ascontiguousarray(p.to_project(state[p.ref])).astype(shapes[p.path].dtype)
     for p in params
