@@ -90,3 +90,10 @@ def test_simulated_report_says_so():
                                 simulated=True)
   assert text.startswith("# Sweep `smoke`\n\n> **Simulated data.**")
   assert "### Table I" in text and "### Table II" in text
+
+
+def test_maxvit2_ref_is_shown_beside_the_papers_maxvit2_numbers():
+  text = report.table1_markdown([], "scratch", ["maxvit2_ref"])
+  assert "| VOT-MaxViT-2 (reference merge) | 421/-- | 542/18 |" in text
+  text = report.table2_markdown([], "scratch", ["maxvit2_ref"])
+  assert "| VOT-MaxViT-2 (reference merge) | 1308 | 783 |" in text

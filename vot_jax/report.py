@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure  # the object API: no pyplot state, no window
@@ -53,6 +54,14 @@ PAPER_TABLE2 = {  # variant -> the eight columns, in TABLE2_PAIRS order (X, Y pe
     "maxvit2": (1308, 783, 769, 780, 1372, 1538, 38, 21),
     "swin": (554, 1103, 869, 973, 1485, 1590, 164, 73),
 }
+# The paper's MaxViT-2 numbers come from the reference's model, with its grid merge: the
+# variant that reruns them as they were computed is maxvit2_ref, so it is shown beside them.
+PAPER_ROW = {"maxvit2_ref": "maxvit2"}
+
+
+def _paper(table: Mapping[str, Any], variants: Sequence[str]) -> dict[str, Any]:
+  """The paper's rows of `table` for the sweep's `variants`."""
+  return {v: table[PAPER_ROW.get(v, v)] for v in variants if PAPER_ROW.get(v, v) in table}
 
 
 def pe_lookup(records: Iterable[Mapping], group: str) -> dict[tuple[str, str, str], float]:
@@ -129,8 +138,8 @@ def _table2_markdown(rows: Mapping[str, Sequence[float | None]]) -> str:
 def table1_markdown(records: Sequence[Mapping], group: str, variants: Sequence[str]) -> str:
   """Table I (PE/GP) for the sweep, then the paper's, clearly labelled."""
   ours = _table1_markdown(table1_cells(pe_lookup(records, group), variants))
-  paper = _table1_markdown({v: {s: PAPER_TABLE1[v][s] for s in TABLE1_COLUMNS}
-                            for v in variants if v in PAPER_TABLE1})
+  paper = _table1_markdown({v: {s: row[s] for s in TABLE1_COLUMNS}
+                            for v, row in _paper(PAPER_TABLE1, variants).items()})
   return (f"### Table I: PE/GP, trained from scratch (group `{group}`)\n\n"
           "PE of the model trained on each subset, on its own test split / GP of the model "
           "trained on Single (of the same object) on that subset. `--`: not in this sweep.\n\n"
@@ -141,8 +150,7 @@ def table1_markdown(records: Sequence[Mapping], group: str, variants: Sequence[s
 def table2_markdown(records: Sequence[Mapping], group: str, variants: Sequence[str]) -> str:
   """Table II (GP per controlled pair), then the paper's, clearly labelled."""
   ours = _table2_markdown(table2_cells(pe_lookup(records, group), variants))
-  paper_rows: dict[str, Sequence[float | None]] = {
-      v: PAPER_TABLE2[v] for v in variants if v in PAPER_TABLE2}
+  paper_rows: dict[str, Sequence[float | None]] = _paper(PAPER_TABLE2, variants)
   paper_rows["Average"] = list(np.mean([PAPER_TABLE2[v] for v in PAPER_TABLE2], axis=0))
   return (f"### Table II: zero-shot GP per controlled pair (group `{group}`)\n\n"
           "Column X of a pair: PE of the model trained on X tested on Y, minus PE of the model "
