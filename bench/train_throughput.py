@@ -1,6 +1,6 @@
 """Does the input pipeline hold the train step back? End-to-end vs step-only examples/s.
 
-    .venv/bin/python bench/train_throughput.py [--model swin] [--preset tiny|paper]
+    .venv/bin/python bench/train_throughput.py [--variant swin] [--preset tiny|paper]
         [--precision float32|bfloat16] [--batch-size B] [--steps N] [--workers K]
 
 Measures, in one run, on simulated ball_single recordings prepared at the model's
@@ -31,6 +31,7 @@ from machine import cpu_description
 
 from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import get_subset
+from vot_jax import config as config_lib
 from vot_jax import data, parallel, train
 from vot_jax.models import count_params, create_model
 
@@ -54,10 +55,10 @@ def machine() -> str:
 def main(argv: list[str] | None = None) -> int:
   gpu = jax.default_backend() == "gpu"
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  p.add_argument("--model", default="swin", choices=train.MODELS)
-  p.add_argument("--preset", default="paper" if gpu else "tiny", choices=train.PRESETS)
+  p.add_argument("--variant", "--model", default="swin", choices=config_lib.VARIANTS)
+  p.add_argument("--preset", default="paper" if gpu else "tiny", choices=config_lib.PRESETS)
   p.add_argument("--precision", default="bfloat16" if gpu else "float32",
-                 choices=train.PRECISIONS)
+                 choices=config_lib.PRECISIONS)
   p.add_argument("--batch-size", type=int, default=4 * jax.device_count(),
                  help="global batch (default: 4 per device, the paper's)")
   p.add_argument("--steps", type=int, default=5, help="steps per timed window")
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
   args = p.parse_args(argv)
 
   mesh = parallel.make_mesh()
-  model = create_model(args.model, args.preset, dtype=args.precision)
+  model = create_model(args.variant, args.preset, dtype=args.precision)
   s = model.image_size
   needed = 1 + args.steps * args.windows  # batches each iterator below reads
   with tempfile.TemporaryDirectory() as tmp:
@@ -95,8 +96,8 @@ def main(argv: list[str] | None = None) -> int:
                                 process_index=jax.process_index(),
                                 process_count=jax.process_count())
 
-    config = train.TrainConfig(workdir="unused", model=args.model, preset=args.preset,
-                               precision=args.precision)
+    config = config_lib.TrainConfig(workdir="unused", variant=args.variant,
+                                    preset=args.preset, precision=args.precision)
     optimizer = train.make_optimizer(config, train.learning_rate_schedule(config, 1000))
     state = train.init_state(model, optimizer, 0, mesh)
     step = train.jit_train_step(train.make_train_step(model, optimizer), state, mesh)
@@ -140,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     return args.steps * args.batch_size / statistics.median(times)
 
   result = {
-      "machine": machine(), "model": args.model, "preset": args.preset,
+      "machine": machine(), "variant": args.variant, "preset": args.preset,
       "precision": args.precision, "params": count_params(state.params),
       "image_size": s, "batch_size": args.batch_size, "workers": args.workers,
       "steps_per_window": args.steps, "windows": args.windows,
@@ -155,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
   result["end_to_end_over_step_only"] = round(
       result["end_to_end_videos_per_s"] / result["step_only_videos_per_s"], 3)
   print(f"machine: {result['machine']}")
-  print(f"{args.model}/{args.preset} {args.precision}, {result['params']:,} params, "
+  print(f"{args.variant}/{args.preset} {args.precision}, {result['params']:,} params, "
         f"{s}px, batch {args.batch_size}, workers {args.workers}")
   print(f"  pipeline alone : {result['pipeline_videos_per_s']:9.2f} videos/s")
   print(f"  step only      : {result['step_only_videos_per_s']:9.2f} videos/s")

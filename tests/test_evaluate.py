@@ -105,11 +105,6 @@ def test_prediction_error_is_the_reference_formula():
   )
 
 
-def test_generalisation_gap():
-  assert evaluate.generalisation_gap(310.0, 120.5) == pytest.approx(189.5)
-  assert evaluate.generalisation_gap(100.0, 150.0) == pytest.approx(-50.0)
-
-
 def test_evaluate_cli_matches_the_training_run(trained, capsys):
   w = trained["workdir"]
   argv = ["--workdir", str(w), "--subset", "ball_single", "--data-dir", str(trained["data"])]
@@ -126,7 +121,7 @@ def test_evaluate_cli_matches_the_training_run(trained, capsys):
 def test_every_test_video_counts_once_whatever_the_batch(trained):
   mesh = parallel.make_mesh()
   model, variables, config = evaluate.load_trained(trained["workdir"], mesh)
-  assert config["model"] == "swin" and model.image_size == 64
+  assert config["variant"] == "swin" and model.image_size == 64
   source = data.open_split("ball_single", "test", image_size=64, data_dir=str(trained["data"]))
   whole = evaluate.evaluate(model, variables, source, 8, mesh)  # 5 videos + 3 padding
   single = evaluate.evaluate(model, variables, source, 1, mesh)
@@ -158,11 +153,11 @@ def test_evaluate_another_subset_builds_its_data(trained, capsys):
 def test_unfinished_or_missing_workdir_is_a_clear_error(tmp_path, capsys):
   assert evaluate.main(["--workdir", str(tmp_path), "--subset", "ball_single"]) == 2
   assert "config.json: no such file" in capsys.readouterr().err
-  (tmp_path / "config.json").write_text(json.dumps({"model": "swin"}))
+  (tmp_path / "config.json").write_text(json.dumps({"variant": "swin"}))
   with pytest.raises(ValueError, match=r"not a vot_jax\.train config"):
     evaluate.load_trained(tmp_path)
   config = {
-    "model": "swin",
+    "variant": "swin",
     "preset": "tiny",
     "precision": "float32",
     "subset": "ball_single",

@@ -40,7 +40,7 @@ def test_shipped_specs_validate(name):
 def test_zero_shot_has_every_table_cell():
   s = spec.load_spec(SWEEPS / "zero_shot.yaml")
   p = spec.plan(s)
-  assert s.preset == "paper" and s.training.epochs == 100
+  assert s.preset == "paper" and s.training["epochs"] == 100
   assert s.variants == {"maxvit": 1e-4, "maxvit2": 1e-4, "swin": 1e-5}
   assert len(p.train) == 3 * 18
   pairs = {(e.train.split("/")[0], e.train.split("/")[-1], e.test) for e in p.evals}

@@ -1,4 +1,4 @@
-"""Training: config, schedule, hashing, event files, the CLI end to end, and its faults.
+"""Training: schedule, hashing, the CLI end to end, and its faults.
 
 The end-to-end tests run `python -m vot_jax.train` in subprocesses (tiny Swin, 64 px
 frames, 16 training videos) sharing one persistent compilation cache, so only
@@ -22,11 +22,12 @@ import pytest
 
 from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import get_subset
-from vot_jax import train
-from vot_jax.models import VARIANTS
+from vot_jax import checkpoint, train, train_cli
+from vot_jax.config import TrainConfig
+from vot_jax.rundir import WorkdirMismatchError
 
 RUN = [
-  "--model",
+  "--model",  # the old name of --variant, still accepted
   "swin",
   "--preset",
   "tiny",
@@ -99,81 +100,19 @@ def _result(proc: subprocess.CompletedProcess) -> dict:
   return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def test_config_is_validated_and_defaults_follow_the_paper(tmp_path):
-  assert train.TrainConfig(workdir="w", model="maxvit").learning_rate == 1e-4
-  assert train.TrainConfig(workdir="w", model="maxvit2").learning_rate == 1e-4
-  assert train.TrainConfig(workdir="w", model="maxvit2_ref").learning_rate == 1e-4
-  assert set(train.DEFAULT_LR) == set(VARIANTS)  # every model variant can be trained
-  assert train.TrainConfig(workdir="w", model="swin").learning_rate == 1e-5
-  assert train.TrainConfig(workdir="w", model="swin", lr=3e-4).learning_rate == 3e-4
-  for bad, match in [
-    ({"model": "vit"}, "model must be"),
-    ({"batch_size": 0}, "batch_size"),
-    ({"precision": "fp16"}, "precision"),
-    ({"subset": "ball"}, "unknown subset"),
-  ]:
-    with pytest.raises(ValueError, match=match):
-      train.TrainConfig(workdir="w", **bad)
-  a = train.TrainConfig(workdir="w1", workers=0, epochs=3)
-  b = train.TrainConfig(workdir="w2", workers=4, epochs=9)  # operational differences only
-  assert a.identity() == b.identity()
-  cos = [train.TrainConfig(workdir="w", schedule="cosine", epochs=e).identity() for e in (3, 9)]
-  assert cos[0] != cos[1]  # the cosine schedule's length depends on the epochs
-
-
 def test_learning_rate_schedules():
-  assert train.learning_rate_schedule(train.TrainConfig(workdir="w", model="swin"), 100) == 1e-5
-  cfg = train.TrainConfig(workdir="w", model="swin", lr=1e-3, warmup_steps=10)
+  assert train.learning_rate_schedule(TrainConfig(workdir="w", variant="swin"), 100) == 1e-5
+  cfg = TrainConfig(workdir="w", variant="swin", lr=1e-3, warmup_steps=10)
   lr = train.learning_rate_schedule(cfg, 100)
   assert float(lr(0)) == 0.0
   np.testing.assert_allclose(float(lr(5)), 5e-4, rtol=1e-6)
   np.testing.assert_allclose([float(lr(10)), float(lr(99))], [1e-3, 1e-3], rtol=1e-6)
   cos = train.learning_rate_schedule(
-    train.TrainConfig(workdir="w", lr=1e-3, schedule="cosine"), 100
+    TrainConfig(workdir="w", lr=1e-3, schedule="cosine"), 100
   )
   np.testing.assert_allclose(
     [float(cos(0)), float(cos(50)), float(cos(100))], [1e-3, 5e-4, 0.0], atol=1e-9
   )
-
-
-def test_params_sha256_depends_on_values_and_names_not_on_insertion_order():
-  a = {"x": np.ones(3, np.float32), "y": {"k": np.zeros((2, 2), np.float32)}}
-  b = {"y": {"k": np.zeros((2, 2), np.float32)}, "x": np.ones(3, np.float32)}
-  assert train.params_sha256(a) == train.params_sha256(b)
-  c = {"x": np.ones(3, np.float32), "y": {"k": np.full((2, 2), 1e-30, np.float32)}}
-  assert train.params_sha256(a) != train.params_sha256(c)
-  d = {"z": np.ones(3, np.float32), "y": {"k": np.zeros((2, 2), np.float32)}}
-  assert train.params_sha256(a) != train.params_sha256(d)
-
-
-def test_event_file_reads_back_in_tensorboard_format(tmp_path):
-  w = train.EventWriter(str(tmp_path))
-  w.scalars(3, {"loss": 1.5, "learning_rate": 1e-4})
-  w.scalars(7, {"loss": 0.25})
-  w.close()
-  assert train.crc32c(b"123456789") == 0xE3069283  # the CRC-32C check value
-  reader = textwrap.dedent(f"""
-      import json
-      import tensorflow as tf
-      out = []
-      for e in tf.compat.v1.train.summary_iterator({w.path!r}):
-        out.append([e.step, e.file_version, {{v.tag: v.simple_value for v in e.summary.value}}])
-      print(json.dumps(out))
-  """)
-  pytest.importorskip("tensorflow")
-  proc = subprocess.run(
-    [sys.executable, "-c", reader],
-    capture_output=True,
-    text=True,
-    timeout=300,
-    env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"),
-  )
-  assert proc.returncode == 0, proc.stderr[-2000:]
-  events = json.loads(proc.stdout.strip().splitlines()[-1])
-  assert events[0][1] == "brain.Event:2"
-  assert [e[0] for e in events[1:]] == [3, 7]
-  assert events[1][2] == pytest.approx({"loss": 1.5, "learning_rate": 1e-4})
-  assert events[2][2] == {"loss": 0.25}
 
 
 @pytest.fixture(scope="module")
@@ -216,10 +155,10 @@ def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(env, whole
   assert steps == list(range(1, 9))  # nothing lost, nothing logged twice
 
   # The finished run again: nothing to do, same result. Another run here: refused.
-  args = train.build_parser().parse_args(_args(env, cut)[3:])
-  assert train.train(train.TrainConfig(**vars(args))) == resumed
-  with pytest.raises(train.WorkdirMismatchError, match=r"holds another run.*lr: workdir has"):
-    train.train(train.TrainConfig(**dict(vars(args), lr=1e-3)))
+  args = train_cli.build_parser().parse_args(_args(env, cut)[3:])
+  assert train.train(TrainConfig(**vars(args))) == resumed
+  with pytest.raises(WorkdirMismatchError, match=r"holds another run.*lr: workdir has"):
+    train.train(TrainConfig(**dict(vars(args), lr=1e-3)))
 
 
 def test_init_from_starts_from_another_runs_final_variables(env, whole, tmp_path):
@@ -228,7 +167,7 @@ def test_init_from_starts_from_another_runs_final_variables(env, whole, tmp_path
 
   w, result = whole
   loaded = train._load_init_variables(str(w), create_model("swin", "tiny"))
-  assert train.params_sha256(loaded) == result["variables_sha256"]
+  assert checkpoint.params_sha256(loaded) == result["variables_sha256"]
   with pytest.raises(ValueError, match="does not match"):
     train._load_init_variables(str(w), create_model("maxvit", "tiny"))
   # A fine-tuning run whose steps barely move (lr 1e-20) ends where the other run ended;
@@ -239,7 +178,10 @@ def test_init_from_starts_from_another_runs_final_variables(env, whole, tmp_path
   after = evaluate.load_trained(tuned)[1]
   for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-7, rtol=0)
-  assert json.loads((tuned / "config.json").read_text())["config"]["init_from"] == str(w)
+  # Stored relative to the run, so a tree of runs can move; read back resolved.
+  saved = json.loads((tuned / "config.json").read_text())["config"]
+  assert saved["init_from"] == os.path.relpath(w, tuned) and "workdir" not in saved
+  assert evaluate.load_trained(tuned)[2]["init_from"] == str(w)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(env, tmp_path):
@@ -258,10 +200,11 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(env, tmp_path)
 _EIGHT_VS_ONE = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
-    from vot_jax import data, parallel, train
+    from vot_jax import checkpoint, data, parallel, train
+    from vot_jax.config import TrainConfig
     from vot_jax.models import create_model
 
-    cfg = train.TrainConfig(workdir="unused", model="swin", preset="tiny", lr=1e-3)
+    cfg = TrainConfig(workdir="unused", variant="swin", preset="tiny", lr=1e-3)
     # Smaller than tiny (one stage, 32 px), to compile quickly; the step is the same code.
     model = create_model("swin", "tiny", image_size=32, depths=(2,), heads=(1,),
                          downscaling=(4,), temporal_depth=1)
@@ -284,10 +227,10 @@ _EIGHT_VS_ONE = textwrap.dedent("""
     update = max(float(np.abs(a - b).max()) for a, b in zip(leaves(out[8][0].params),
                                                            leaves(out[8][2])))
     # A checkpoint written from 8 devices, restored onto 1.
-    manager = train.checkpoint_manager(sys.argv[1], keep=1)
-    train.save_checkpoint(manager, out[8][0], data.DataState(0, 1))
+    manager = checkpoint.manager(sys.argv[1], keep=1)
+    checkpoint.save(manager, out[8][0], data.DataState(0, 1))
     mesh1 = parallel.make_mesh(jax.devices()[:1])
-    restored, ds = train.restore_checkpoint(manager, 1, train.abstract_state(model, opt, mesh1))
+    restored, ds = checkpoint.restore(manager, 1, train.abstract_state(model, opt, mesh1))
     manager.close()
     same = all(np.array_equal(a, b) for a, b in zip(leaves(restored), leaves(out[8][0])))
     print(json.dumps({"devices": jax.device_count(), "diff": diff, "update": update,

@@ -3,8 +3,28 @@
 from __future__ import annotations
 
 import importlib
+import logging
 import sys
 from collections.abc import Mapping, Sequence
+
+
+class _QuietTfds(logging.Filter):
+  """Drops the notices tfds logs every time a custom config is opened (twice per
+  open, hundreds per sweep); its warnings about the data itself still show."""
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith(("Using custom data configuration",
+                                                "Variant folder"))
+
+
+_QUIET_TFDS = _QuietTfds()
+
+
+def quiet_tfds_notices() -> None:
+  """For entry points that open this project's own configs: a process-wide
+  filter on absl's logger, so libraries never install it on import. Installing
+  it again is a no-op (the same filter object)."""
+  logging.getLogger("absl").addFilter(_QUIET_TFDS)
 
 
 def dispatch(prog: str, commands: Mapping[str, tuple[str, str]],

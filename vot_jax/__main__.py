@@ -9,7 +9,7 @@ from tfds_cloudgripper.cli import dispatch
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("vot_jax.demo", "the end-to-end demo that `make demo` runs (the smoke sweep)"),
     "models": ("vot_jax.models.__main__", "parameters and GFLOPs of each variant and preset"),
-    "train": ("vot_jax.train", "train one model on one sub-dataset (resumable)"),
+    "train": ("vot_jax.train_cli", "train one model on one sub-dataset (resumable)"),
     "evaluate": ("vot_jax.evaluate", "PE of a trained run on a test split"),
     "import-torch": ("vot_jax.models.import_torch",
                      "a workdir holding the authors' PyTorch weights, evaluable as a run"),

@@ -243,7 +243,3 @@ def open_split(subset: str, split: str, *, image_size: int, data_dir: str,
   prepare(subset, image_size=image_size, data_dir=data_dir, manual_dir=manual_dir)
   decoders = None if decode_bottom_video else {"bottom_video": _KeepEncoded()}
   return _builder(subset, image_size, data_dir).as_data_source(split, decoders=decoders)
-
-
-def default_data_dir() -> str:
-  return os.environ.get("TFDS_DATA_DIR", os.path.expanduser("~/tensorflow_datasets"))

@@ -20,12 +20,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 
-from vot_jax import data, fsutil, parallel
+from tfds_cloudgripper.cli import quiet_tfds_notices
+from tfds_cloudgripper.progress import Progress
+from vot_jax import checkpoint, data, parallel
+from vot_jax.config import default_data_dir
 from vot_jax.programs import ProgramCache, model_key
-
-VARIABLES_DIR = "variables"  # the finished run's model variables, inside a workdir
+from vot_jax.rundir import RunDir
 
 
 def per_video_error(pred: jax.Array, label: jax.Array) -> jax.Array:
@@ -42,11 +43,6 @@ def prediction_error(pred: jax.Array, label: jax.Array,
     return jnp.mean(err)
   mask = mask.astype(jnp.float32)
   return jnp.sum(err * mask) / jnp.maximum(jnp.sum(mask), 1.0)
-
-
-def generalisation_gap(pe_cross: float, pe_scratch: float) -> float:
-  """GP: PE of a model on a new test set minus PE of the model trained on that set."""
-  return float(pe_cross) - float(pe_scratch)
 
 
 def make_predict_fn(model: Any, mesh: jax.sharding.Mesh):
@@ -96,11 +92,8 @@ def evaluate(model: Any, variables: Any, source: Any, batch_size: int,
   batches = data.eval_batches(source, global_batch=batch_size, workers=workers,
                               process_index=jax.process_index(),
                               process_count=jax.process_count())
-  bar = None
-  if progress and jax.process_index() == 0:
-    from tqdm import tqdm
-
-    bar = tqdm(total=-(-len(source) // batch_size), unit="batch", desc="eval")
+  bar = Progress(-(-len(source) // batch_size), desc="eval", unit="batch",
+                 enabled=progress and jax.process_index() == 0)
   try:
     for local in batches:
       g = parallel.to_global({k: local[k] for k in ("video", "label", "mask")}, mesh)
@@ -108,12 +101,10 @@ def evaluate(model: Any, variables: Any, source: Any, batch_size: int,
       labels.append(parallel.to_host(g["label"]))
       masks.append(parallel.to_host(g["mask"]))
       ids.append(local["id"])
-      if bar is not None:
-        bar.update(1)
+      bar.update(1)
   finally:
     batches.close()
-    if bar is not None:
-      bar.close()
+    bar.close()
   pred, label = np.concatenate(preds), np.concatenate(labels)
   mask = np.concatenate(masks) > 0
   id_arr = _global_ids(np.concatenate(ids), batch_size // jax.process_count())
@@ -123,60 +114,40 @@ def evaluate(model: Any, variables: Any, source: Any, batch_size: int,
           "id": id_arr[mask], "error": error[mask]}
 
 
-def save_evaluation(result: dict[str, Any], out_dir: str | os.PathLike, name: str,
-                    extra: dict[str, Any] | None = None) -> dict[str, Any]:
-  """Writes `name`.json (pe, counts) and `name`.npz (pred, label, id, error); returns the json."""
-  os.makedirs(out_dir, exist_ok=True)
-  summary = {"pe": result["pe"], "num_videos": result["num_videos"], **(extra or {})}
+def save_evaluation(result: dict[str, Any], run: RunDir, subset: str,
+                    **extra: Any) -> dict[str, Any]:
+  """Writes the run's eval/`subset`.json (pe, counts, `extra`) and .npz (pred, label, id,
+  error) from process 0; returns the json's content."""
+  summary = {"pe": result["pe"], "num_videos": result["num_videos"], "subset": subset, **extra}
   if jax.process_index() == 0:
-    np.savez(os.path.join(out_dir, f"{name}.npz"), pred=result["pred"], label=result["label"],
-             id=np.asarray(result["id"], dtype=str), error=result["error"])
-    fsutil.atomic_write_json(os.path.join(out_dir, f"{name}.json"), summary)
+    run.write_eval(subset, summary, {"pred": result["pred"], "label": result["label"],
+                                     "id": np.asarray(result["id"], dtype=str),
+                                     "error": result["error"]})
   return summary
-
-
-def read_config(workdir: str | os.PathLike) -> dict[str, Any]:
-  """The training configuration saved in a workdir's config.json."""
-  path = os.path.join(workdir, "config.json")
-  try:
-    with open(path) as f:
-      saved = json.load(f)
-  except FileNotFoundError:
-    raise FileNotFoundError(f"{path}: no such file; is {workdir} a training workdir?") from None
-  except json.JSONDecodeError as e:
-    raise ValueError(f"{path}: not valid JSON ({e})") from None
-  config = saved.get("config") if isinstance(saved, dict) else None
-  missing = [k for k in ("model", "preset", "precision", "subset", "batch_size")
-             if not isinstance(config, dict) or k not in config]
-  if missing:
-    raise ValueError(f"{path}: not a vot_jax.train config (missing {', '.join(missing)})")
-  return config
 
 
 def model_from_config(config: dict[str, Any]) -> Any:
   from vot_jax.models import create_model
 
-  return create_model(config["model"], config["preset"], dtype=config["precision"])
+  return create_model(config["variant"], config["preset"], dtype=config["precision"])
 
 
 def load_trained(workdir: str | os.PathLike,
                  mesh: jax.sharding.Mesh | None = None) -> tuple[Any, Any, dict[str, Any]]:
   """(model, variables, config) of a finished training run, variables replicated on `mesh`."""
-  config = read_config(workdir)
-  path = os.path.abspath(os.path.join(workdir, VARIABLES_DIR))
-  if not os.path.isdir(path):
-    raise FileNotFoundError(
-        f"{path}: no final variables; the run in {workdir} has not finished training")
-  mesh = parallel.make_mesh() if mesh is None else mesh
-  model = model_from_config(config)
   from vot_jax.models import abstract_variables
 
+  run = RunDir(workdir)
+  config = run.read_config()
+  if not run.variables_dir.is_dir():
+    raise FileNotFoundError(f"{run.variables_dir.absolute()}: no final variables; the run in "
+                            f"{workdir} has not finished training")
+  mesh = parallel.make_mesh() if mesh is None else mesh
+  model = model_from_config(config)
   sharding = parallel.replicated(mesh)
   target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
                         abstract_variables(model))
-  with ocp.StandardCheckpointer() as ckpt:
-    variables = ckpt.restore(path, target)
-  return model, variables, config
+  return model, checkpoint.restore_variables(run.variables_dir, target), config
 
 
 def open_test_split(subset: str, image_size: int, data_dir: str,
@@ -194,9 +165,8 @@ def evaluate_workdir(workdir: str, subset: str, *, data_dir: str, manual_dir: st
   batch = batch_size or eval_batch_size(config["batch_size"], mesh)
   source = open_test_split(subset, model.image_size, data_dir, manual_dir)
   result = evaluate(model, variables, source, batch, mesh, workers=workers, progress=progress)
-  return save_evaluation(result, os.path.join(workdir, "eval"), subset,
-                         {"subset": subset, "trained_on": config["subset"],
-                          "model": config["model"], "preset": config["preset"]})
+  return save_evaluation(result, RunDir(workdir), subset, trained_on=config["subset"],
+                         variant=config["variant"], preset=config["preset"])
 
 
 def eval_batch_size(train_batch: int, mesh: jax.sharding.Mesh) -> int:
@@ -212,7 +182,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       "a JSON line with pe and writes WORKDIR/eval/SUBSET.json and .npz (pred, label, id).")
   parser.add_argument("--workdir", required=True, help="a finished `python -m vot_jax.train` run")
   parser.add_argument("--subset", required=True, help="test split of this sub-dataset")
-  parser.add_argument("--data-dir", default=data.default_data_dir(),
+  parser.add_argument("--data-dir", default=default_data_dir(),
                       help="prepared datasets (default: $TFDS_DATA_DIR or ~/tensorflow_datasets)")
   parser.add_argument("--manual-dir", default=None,
                       help="raw recordings, to prepare the subset if it is missing")
@@ -221,6 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                       "multiple of the device count)")
   parser.add_argument("--workers", type=int, default=0, help="input worker processes")
   args = parser.parse_args(argv)
+  quiet_tfds_notices()
   parallel.initialize_distributed()
   try:
     summary = evaluate_workdir(args.workdir, args.subset, data_dir=args.data_dir,

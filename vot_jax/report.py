@@ -2,7 +2,7 @@
 
 Everything here is a function of the records (the lines of results.jsonl) and,
 for the Fig. 4 panels, of arrays handed in: no devices, no datasets. The GP
-rule lives in `vot_jax.evaluate.generalisation_gap`, used for every cell.
+rule lives in `vot_jax.scores.generalisation_gap`, used for every cell.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 from matplotlib.figure import Figure  # the object API: no pyplot state, no window
 from matplotlib.patches import Rectangle
 
-from vot_jax.evaluate import generalisation_gap
+from vot_jax.scores import generalisation_gap
 
 VARIANT_TITLES = {"maxvit": "VOT-MaxViT", "maxvit2": "VOT-MaxViT-2",
                   "maxvit2_ref": "VOT-MaxViT-2 (reference merge)", "swin": "VOT-Swin-T"}

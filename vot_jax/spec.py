@@ -20,11 +20,9 @@ from typing import Any
 import yaml
 
 from tfds_cloudgripper.subsets import SUBSET_NAMES
-from vot_jax.models import VARIANTS
-from vot_jax.train import DEFAULT_LR  # the paper's learning rates
+from vot_jax import config as config_lib
+from vot_jax.config import DEFAULT_LR, PRESETS, VARIANTS
 
-PRESETS = ("paper", "tiny")
-PRECISIONS = ("float32", "bfloat16")
 REPORTS = ("table1", "table2", "fig5")
 
 
@@ -48,16 +46,6 @@ class DataSpec:
   data_dir: str
   manual_dir: str | None  # real recordings; None when simulated
   simulate: SimulateSpec | None
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainingSpec:
-  epochs: int
-  batch_size: int
-  precision: str
-  seed: int
-  checkpoint_every: int
-  workers: int
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,7 +78,7 @@ class Spec:
   data: DataSpec
   variants: Mapping[str, float]  # variant -> learning rate
   preset: str
-  training: TrainingSpec
+  training: Mapping[str, Any]  # config.SWEEP_FIELDS -> value, for every train cell
   train_groups: tuple[TrainGroup, ...]
   eval_groups: tuple[EvalGroup, ...]
   reports: tuple[str, ...]
@@ -278,20 +266,22 @@ def _models(raw: Any) -> tuple[dict[str, float], str]:
   return variants, preset
 
 
-def _training(raw: Any) -> TrainingSpec:
+def _training(raw: Any) -> dict[str, Any]:
+  """The TrainConfig fields a spec may set, each checked by TrainConfig's own rule,
+  missing ones at TrainConfig's defaults."""
   raw = _require(raw or {}, "training")
-  allowed = ("epochs", "batch_size", "precision", "seed", "checkpoint_every", "workers")
-  _check_keys(raw, "training", allowed)
-  return TrainingSpec(
-      epochs=_int(raw.get("epochs", 100), "training.epochs", 1),
-      batch_size=_int(raw.get("batch_size", 4), "training.batch_size", 1),
-      precision=_choice(raw.get("precision", "float32"), "training.precision", PRECISIONS),
-      seed=_int(raw.get("seed", 0), "training.seed"),
-      checkpoint_every=_int(raw.get("checkpoint_every", 500), "training.checkpoint_every", 1),
-      workers=_int(raw.get("workers", 0), "training.workers"))
+  _check_keys(raw, "training", config_lib.SWEEP_FIELDS)
+  training = {}
+  for name in config_lib.SWEEP_FIELDS:
+    value = raw.get(name, config_lib.default(name))
+    error = config_lib.check(name, value)
+    if error:
+      raise SpecError(f"training.{name}: {error}")
+    training[name] = value
+  return training
 
 
-def _train_groups(raw: Any, training: TrainingSpec,
+def _train_groups(raw: Any, training: Mapping[str, Any],
                   variants: Sequence[str]) -> tuple[TrainGroup, ...]:
   if not isinstance(raw, list) or not raw:
     raise SpecError("experiments.train: expected a non-empty list of train groups")
@@ -305,7 +295,7 @@ def _train_groups(raw: Any, training: TrainingSpec,
       raise SpecError(f"{where}.name: expected an identifier, got {name!r}")
     if name in groups:
       raise SpecError(f"{where}.name: {name!r} is defined twice")
-    epochs = _int(item.get("epochs", training.epochs), f"{where}.epochs", 1)
+    epochs = _int(item.get("epochs", training["epochs"]), f"{where}.epochs", 1)
     if "from" not in item:
       if "sizes" in item:
         raise SpecError(f"{where}.sizes: only a fine-tuning group (with 'from') has sizes")

@@ -15,7 +15,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import logging
 import os
 import socket
 import subprocess
@@ -26,14 +25,16 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import jax
-import numpy as np
-from tqdm import tqdm
 
+from tfds_cloudgripper.cli import quiet_tfds_notices
+from tfds_cloudgripper.progress import Progress
 from vot_jax import data, evaluate, fsutil, parallel, report
+from vot_jax.config import TrainConfig
 from vot_jax.models import create_model
 from vot_jax.programs import ProgramCache
+from vot_jax.rundir import RunDir
 from vot_jax.spec import EvalCell, Plan, Spec, SpecError, TrainCell, load_spec, plan
-from vot_jax.train import TrainConfig, train
+from vot_jax.train import train
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,8 +56,9 @@ class Layout:
     root = data_dir / f"simulated-{hashlib.sha256(settings.encode()).hexdigest()[:10]}"
     return cls(workdir, root / "raw", root / "tensorflow_datasets")
 
-  def cell_dir(self, cell: TrainCell) -> Path:
-    return self.workdir / "cells" / cell.id
+  def cell_dir(self, cell: TrainCell | str) -> Path:
+    """A train cell's run directory (`rundir.RunDir`); `cell` or its id."""
+    return self.workdir / "cells" / (cell if isinstance(cell, str) else cell.id)
 
   def eval_file(self, cell: EvalCell) -> Path:
     return self.workdir / "evals" / f"{cell.id}.json"
@@ -164,17 +166,6 @@ def slurm_script(spec_path: Path, spec: Spec, shards: int, workdir: Path) -> str
 # Running
 
 
-@dataclasses.dataclass
-class Progress:
-  """Cells done / total with an ETA from the cells finished in this run."""
-
-  bar: tqdm
-
-  def advance(self, what: str) -> None:
-    self.bar.set_postfix_str(what, refresh=False)
-    self.bar.update(1)
-
-
 def prepare_raw(spec: Spec, layout: Layout) -> None:
   """Makes the simulated recordings once (under a lock, marked complete at
   the end, so a killed simulation is redone), or checks the real ones exist."""
@@ -235,7 +226,7 @@ def _prediction_plots(records: list[dict], layout: Layout, plots_dir: Path,
             and r.get("finetune_size") is None][:max_plots]
   paths = []
   for r in chosen:
-    saved = np.load(r["predictions"], allow_pickle=False)
+    saved = RunDir(layout.cell_dir(r["train_cell"])).load_eval_arrays(r["test"])
     # Evaluation runs in record order, so row i of the npz is record i of the split.
     source = data.open_split(r["test"], "test", image_size=r["image_size"],
                              data_dir=str(layout.data_dir), decode_bottom_video=True)
@@ -244,7 +235,7 @@ def _prediction_plots(records: list[dict], layout: Layout, plots_dir: Path,
       example = source[i]
       ident = example["id"].decode() if isinstance(example["id"], bytes) else str(example["id"])
       if ident != str(saved["id"][i]):
-        raise ValueError(f"{r['predictions']}: row {i} is {saved['id'][i]}, but the test split's "
+        raise ValueError(f"{layout.workdir / r['predictions']}: row {i} is {saved['id'][i]}, but the test split's "
                          f"record {i} is {ident}; rerun the evaluation")
       examples.append({"bottom_video": example["bottom_video"], "label": saved["label"][i],
                        "pred": saved["pred"][i], "id": ident})
@@ -261,15 +252,12 @@ def _prediction_plots(records: list[dict], layout: Layout, plots_dir: Path,
 def enable_compilation_cache(path: Path) -> None:
   """JAX's persistent compilation cache: cells of the same shapes (and reruns)
   load compiled steps instead of compiling them again. A cache the user chose
-  (JAX_COMPILATION_CACHE_DIR) wins."""
+  (JAX_COMPILATION_CACHE_DIR) wins. It changes jax.config for the whole
+  process, so only entry points (`main`, benchmarks) call it."""
   if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     jax.config.update("jax_compilation_cache_dir", str(path))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
-
-def train_finished(cell_dir: Path) -> bool:
-  return (cell_dir / "result.json").exists() and (cell_dir / evaluate.VARIABLES_DIR).is_dir()
 
 
 def _prepared(layout: Layout, subset: str, image_size: int) -> None:
@@ -285,17 +273,16 @@ def run_train_cell(spec: Spec, cell: TrainCell, layout: Layout,
   cell_dir = layout.cell_dir(cell)
   timing_file = cell_dir / "sweep_timing.json"
   timing = fsutil.read_json(timing_file) or {"runs": []}
-  if train_finished(cell_dir):
+  if RunDir(cell_dir).finished():
     return sum(run["seconds"] for run in timing["runs"])
   model = create_model(cell.variant, spec.preset)
   _prepared(layout, cell.subset, model.image_size)
-  config = TrainConfig(
-      workdir=str(cell_dir), model=cell.variant, preset=spec.preset, subset=cell.subset,
-      data_dir=str(layout.data_dir), manual_dir=str(layout.manual_dir), epochs=cell.epochs,
-      batch_size=spec.training.batch_size, seed=spec.training.seed, lr=cell.lr,
-      precision=spec.training.precision, max_train_examples=cell.max_train_examples,
-      init_from=str(layout.workdir / "cells" / cell.source) if cell.source else None,
-      checkpoint_every=spec.training.checkpoint_every, workers=spec.training.workers)
+  config = TrainConfig(**{
+      **spec.training, "workdir": str(cell_dir), "variant": cell.variant,
+      "preset": spec.preset, "subset": cell.subset, "data_dir": str(layout.data_dir),
+      "manual_dir": str(layout.manual_dir), "epochs": cell.epochs, "lr": cell.lr,
+      "max_train_examples": cell.max_train_examples,
+      "init_from": str(layout.cell_dir(cell.source)) if cell.source else None})
   start = time.time()
   train(config, programs)
   # One entry per process that trained this cell; interrupted runs left none.
@@ -311,31 +298,31 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
   """Every pending evaluation of one trained cell, its checkpoint loaded once."""
   if not evals:
     return
-  cell_dir = layout.cell_dir(cell)
-  result = fsutil.read_json(cell_dir / "result.json")
+  run = RunDir(layout.cell_dir(cell))
+  result = run.read_result()
   mesh = parallel.make_mesh()
-  model, variables, _ = evaluate.load_trained(cell_dir, mesh)
+  model, variables, _ = evaluate.load_trained(run.path, mesh)
   for e in evals:
     start = time.time()
-    saved = fsutil.read_json(cell_dir / "eval" / f"{e.test}.json")
+    saved = run.read_eval(e.test)
     if saved is None or e.test != cell.subset:  # training already evaluated its own subset
       _prepared(layout, e.test, model.image_size)
       source = data.open_split(e.test, "test", image_size=model.image_size,
                                data_dir=str(layout.data_dir))
-      batch = evaluate.eval_batch_size(spec.training.batch_size, mesh)
+      batch = evaluate.eval_batch_size(spec.training["batch_size"], mesh)
       ev = evaluate.evaluate(model, variables, source, batch, mesh,
-                             workers=spec.training.workers, programs=programs)
-      saved = evaluate.save_evaluation(ev, cell_dir / "eval", e.test,
-                                       {"subset": e.test, "trained_on": cell.subset,
-                                        "model": cell.variant, "preset": spec.preset})
+                             workers=spec.training["workers"], programs=programs)
+      saved = evaluate.save_evaluation(ev, run, e.test, trained_on=cell.subset,
+                                       variant=cell.variant, preset=spec.preset)
     record = {
         "variant": cell.variant, "preset": spec.preset, "train": cell.train_label,
         "train_subset": cell.subset, "train_group": cell.group,
         "finetune_size": cell.max_train_examples, "source_subset": cell.source_subset,
         "test": e.test, "pe": saved["pe"], "num_test_videos": saved["num_videos"],
         "train_cell": cell.id, "eval_id": e.id,
-        "checkpoint": str(cell_dir / evaluate.VARIABLES_DIR),
-        "predictions": str(cell_dir / "eval" / f"{e.test}.npz"),
+        # Relative to the sweep's workdir, so the whole tree can be moved.
+        "checkpoint": str(run.variables_dir.relative_to(layout.workdir)),
+        "predictions": str(run.eval_file(e.test, ".npz").relative_to(layout.workdir)),
         "image_size": model.image_size, "steps": result["steps"],
         "num_train_examples": result["num_train_examples"],
         "params_sha256": result["params_sha256"], "devices": result["devices"],
@@ -345,22 +332,20 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     fsutil.atomic_write_json(layout.eval_file(e), record)
-    progress.advance(e.id)
+    progress.update(1, e.id)
 
 
 def run(spec: Spec, p: Plan, layout: Layout, full: Plan, *, retry_failed: bool = True) -> int:
   """Runs every cell of `p` (a part of the spec's plan `full`) not yet done,
   then rewrites the results and report of `full`; returns how many failed."""
   layout.workdir.mkdir(parents=True, exist_ok=True)
-  enable_compilation_cache(layout.workdir / "jax_cache")
   commit = git_commit()
   programs = ProgramCache()  # every cell of one model shares its compiled step
   prepare_raw(spec, layout)
   total = len(p.train) + len(p.evals)
   done = sum(layout.eval_file(e).exists() for e in p.evals)
-  done += sum(train_finished(layout.cell_dir(c)) for c in p.train)
-  progress = Progress(tqdm(total=total, initial=done, desc=f"sweep {spec.name}",
-                               unit="cell", position=0, dynamic_ncols=True))
+  done += sum(RunDir(layout.cell_dir(c)).finished() for c in p.train)
+  progress = Progress(total, initial=done, desc=f"sweep {spec.name}", unit="cell")
   failed: set[str] = set()
   pending = list(p.train)
   while pending:
@@ -371,9 +356,9 @@ def run(spec: Spec, p: Plan, layout: Layout, full: Plan, *, retry_failed: bool =
         _record_failure(layout, cell.id, f"skipped: its source cell {cell.source} failed")
         continue
       evals = [e for e in p.evals_of(cell.id) if not layout.eval_file(e).exists()]
-      if train_finished(layout.cell_dir(cell)) and not evals:
+      if RunDir(layout.cell_dir(cell)).finished() and not evals:
         continue
-      if cell.source and not train_finished(layout.cell_dir(_by_id(p, cell.source))):
+      if cell.source and not RunDir(layout.cell_dir(cell.source)).finished():
         deferred.append(cell)  # its source runs in another process right now
         continue
       lock = layout.lock(cell.id)
@@ -384,29 +369,25 @@ def run(spec: Spec, p: Plan, layout: Layout, full: Plan, *, retry_failed: bool =
         if not retry_failed and layout.failed_file(cell.id).exists():
           failed.add(cell.id)
           continue
-        finished = train_finished(layout.cell_dir(cell))
+        finished = RunDir(layout.cell_dir(cell)).finished()
         seconds = run_train_cell(spec, cell, layout, programs)
         if not finished:
-          progress.advance(cell.id)
+          progress.update(1, cell.id)
         run_eval_cells(spec, cell, evals, layout, seconds, commit, progress, programs)
         layout.failed_file(cell.id).unlink(missing_ok=True)
       except Exception as e:  # one failed cell must not stop the sweep
         failed.add(cell.id)
         _record_failure(layout, cell.id, f"{type(e).__name__}: {e}", traceback.format_exc())
-        tqdm.write(f"cell {cell.id} FAILED: {type(e).__name__}: {e}")
+        progress.write(f"cell {cell.id} FAILED: {type(e).__name__}: {e}")
       finally:
         lock.release()
       rebuild_results(full, layout)
     if deferred and len(deferred) == len(pending):
       time.sleep(5)  # every remaining cell is held by another process
     pending = deferred
-  progress.bar.close()
+  progress.close()
   write_report(spec, layout, rebuild_results(full, layout))
   return len(failed)
-
-
-def _by_id(p: Plan, ident: str) -> TrainCell:
-  return next(c for c in p.train if c.id == ident)
 
 
 def _record_failure(layout: Layout, cell_id: str, error: str, trace: str = "") -> None:
@@ -434,17 +415,8 @@ def _parse_shard(text: str) -> tuple[int, int]:
   return index, count
 
 
-class _QuietTfds(logging.Filter):
-  """Drops the notices tfds logs every time a custom config is opened (hundreds
-  per sweep); its warnings about the data itself still show."""
-
-  def filter(self, record: logging.LogRecord) -> bool:
-    return not record.getMessage().startswith(("Using custom data configuration",
-                                                "Variant folder"))
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-  logging.getLogger("absl").addFilter(_QuietTfds())
+  quiet_tfds_notices()
   parser = argparse.ArgumentParser(prog="python -m vot_jax.sweep", description=__doc__,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("spec", type=Path, help="a sweep spec (YAML), e.g. sweeps/zero_shot.yaml")
@@ -492,6 +464,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     records = rebuild_results(full, layout)
     print(f"wrote {write_report(spec, layout, records)} from {len(records)} evaluations")
     return 0
+  workdir.mkdir(parents=True, exist_ok=True)
+  enable_compilation_cache(workdir / "jax_cache")
   try:
     failures = run(spec, p, layout, full, retry_failed=not args.no_retry_failed)
   except SpecError as e:

@@ -37,18 +37,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vot_jax.config import GRID, PRESETS, VARIANTS
 from vot_jax.models.layers import Dtype, dense, layer_norm, posemb_sincos_1d
 from vot_jax.models.maxvit import MaxViT, MaxViTConfig
 from vot_jax.models.swin import Swin, SwinConfig
 from vot_jax.models.temporal import TemporalConfig, TemporalTransformer
 from vot_jax.models.token_learner import TokenLearner
-
-# "maxvit2_ref" is MaxViT-2 as the reference runs it (its second attention merged back with
-# the grid pattern, see maxvit.py): for the authors' MaxViT-2 weights and the paper's column as
-# the paper ran it. "maxvit2" is the corrected one.
-VARIANTS = ("maxvit", "maxvit2", "maxvit2_ref", "swin")
-PRESETS = ("paper", "tiny")
-GRID = (12, 16)
 
 
 class VOT(nn.Module):
