@@ -30,9 +30,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from tfds_cloudgripper import tracking
+from tfds_cloudgripper.progress import Progress
 from tfds_cloudgripper.sim import physics, render
 from tfds_cloudgripper.subsets import SUBSETS, Subset, parse_subsets
 
@@ -164,7 +164,7 @@ def simulate_dataset(out_dir: str | Path, subsets: Sequence[Subset], n_train: in
     raise ValueError(f"workers must be >= 1, got {workers}")
   jobs = [j for s in subsets for j in plan_jobs(out_dir, s, n_train, n_test)]
   tasks = [(j, seed, tuple(top_size), tuple(bottom_size)) for j in jobs]
-  bar = _progress(len(tasks), progress)
+  bar = Progress(len(tasks), desc="simulate", unit="rec", enabled=progress)
   paths: list[Path] = []
   if workers == 1:
     for task in tasks:
@@ -180,10 +180,6 @@ def simulate_dataset(out_dir: str | Path, subsets: Sequence[Subset], n_train: in
         bar.update()
   bar.close()
   return paths
-
-
-def _progress(total: int, enabled: bool):
-  return tqdm(total=total, unit="rec", disable=not enabled, file=sys.stderr)
 
 
 def _check_size(size: Sequence[int], name: str) -> None:
