@@ -3,86 +3,21 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
+import shutil
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tfds_cloudgripper.simulate import simulate_dataset
-from tfds_cloudgripper.subsets import get_subset
 from vot_jax import data, evaluate, parallel
-
-# The same run as tests/test_train.py, so the two share compiled programs.
-RUN = [
-  "--model",
-  "swin",
-  "--preset",
-  "tiny",
-  "--subset",
-  "ball_single",
-  "--epochs",
-  "2",
-  "--batch-size",
-  "4",
-  "--checkpoint-every",
-  "2",
-  "--log-every",
-  "1",
-  "--no-progress",
-]
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-  """A finished tiny run on ball_single (16 train, 5 test); raw ball_double beside it."""
-  base = tmp_path_factory.getbasetemp()
-  raw = tmp_path_factory.mktemp("raw")
-  simulate_dataset(
-    raw,
-    [get_subset("ball_single"), get_subset("ball_double")],
-    n_train=16,
-    n_test=5,
-    seed=0,
-    top_size=(64, 36),
-    bottom_size=(160, 120),
-    progress=False,
-  )
-  data_dir, workdir = tmp_path_factory.mktemp("prepared"), tmp_path_factory.mktemp("run")
-  env = dict(
-    os.environ,
-    JAX_PLATFORMS="cpu",
-    JAX_COMPILATION_CACHE_DIR=str(base / "jax_cache"),
-    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-  )
-  env.pop("XLA_FLAGS", None)
-  proc = subprocess.run(
-    [
-      sys.executable,
-      "-m",
-      "vot_jax.train",
-      *RUN,
-      "--manual-dir",
-      str(raw),
-      "--data-dir",
-      str(data_dir),
-      "--workdir",
-      str(workdir),
-    ],
-    env=env,
-    capture_output=True,
-    text=True,
-    timeout=600,
-  )
-  assert proc.returncode == 0, proc.stderr[-3000:]
-  return {
-    "raw": raw,
-    "data": data_dir,
-    "workdir": workdir,
-    "result": json.loads((workdir / "result.json").read_text()),
-  }
+def trained(mini, tiny_run, tmp_path_factory):
+  """A copy of the shared tiny run on ball_single: these tests write eval records into it."""
+  workdir = Path(shutil.copytree(tiny_run[0], tmp_path_factory.mktemp("evaluate") / "run"))
+  return {"raw": mini.raw, "data": mini.data, "workdir": workdir, "result": tiny_run[1]}
 
 
 def test_prediction_error_is_the_reference_formula():
@@ -131,7 +66,7 @@ def test_every_test_video_counts_once_whatever_the_batch(trained):
   assert list(whole["id"]) == [source[i]["id"].decode() for i in range(5)]
 
 
-def test_evaluate_another_subset_builds_its_data(trained, capsys):
+def test_evaluate_another_subset_builds_its_data(trained, capsys, tmp_path):
   w = trained["workdir"]
   argv = [
     "--workdir",
@@ -139,7 +74,7 @@ def test_evaluate_another_subset_builds_its_data(trained, capsys):
     "--subset",
     "ball_double",
     "--data-dir",
-    str(trained["data"]),
+    str(tmp_path / "data"),  # not the shared one: this test builds into it
     "--manual-dir",
     str(trained["raw"]),
   ]

@@ -74,11 +74,9 @@ RECORD_KEYS = {
 
 
 @pytest.fixture(scope="module")
-def shared(tmp_path_factory):
-  base = tmp_path_factory.mktemp("sweep")
-  env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(base / "jax_cache"))
-  env.pop("XLA_FLAGS", None)
-  return {"base": base, "env": env}
+def shared(tmp_path_factory, cpu_env):
+  """A base dir and the session's subprocess environment (tests/conftest.py)."""
+  return {"base": tmp_path_factory.mktemp("sweep"), "env": cpu_env}
 
 
 def _write_spec(directory: Path, **changes) -> Path:

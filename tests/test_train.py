@@ -1,8 +1,8 @@
 """Training: schedule, hashing, the CLI end to end, and its faults.
 
-The end-to-end tests run `python -m vot_jax.train` in subprocesses (tiny Swin, 64 px
-frames, 16 training videos) sharing one persistent compilation cache, so only
-the first run pays for compiling.
+The end-to-end tests run `python -m vot_jax.train` in subprocesses on the session's
+shared mini data (tests/conftest.py: tiny Swin, 64 px frames, 16 training videos),
+with one persistent compilation cache, so only the first run pays for compiling.
 """
 
 from __future__ import annotations
@@ -20,84 +20,9 @@ import jax
 import numpy as np
 import pytest
 
-from tfds_cloudgripper.simulate import simulate_dataset
-from tfds_cloudgripper.subsets import get_subset
 from vot_jax import checkpoint, train, train_cli
 from vot_jax.config import TrainConfig
 from vot_jax.rundir import WorkdirMismatchError
-
-RUN = [
-  "--model",  # the old name of --variant, still accepted
-  "swin",
-  "--preset",
-  "tiny",
-  "--subset",
-  "ball_single",
-  "--epochs",
-  "2",
-  "--batch-size",
-  "4",
-  "--checkpoint-every",
-  "2",
-  "--log-every",
-  "1",
-  "--no-progress",
-]
-
-
-@pytest.fixture(scope="module")
-def env(tmp_path_factory):
-  """Raw recordings (16 train, 5 test), a data dir, a compilation cache, subprocess env."""
-  base = tmp_path_factory.getbasetemp()
-  raw = tmp_path_factory.mktemp("raw")
-  simulate_dataset(
-    raw,
-    [get_subset("ball_single")],
-    n_train=16,
-    n_test=5,
-    seed=0,
-    top_size=(64, 36),
-    bottom_size=(160, 120),
-    progress=False,
-  )
-  proc_env = dict(
-    os.environ,
-    JAX_PLATFORMS="cpu",
-    JAX_COMPILATION_CACHE_DIR=str(base / "jax_cache"),
-    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-  )
-  proc_env.pop("XLA_FLAGS", None)
-  return {"raw": raw, "data": tmp_path_factory.mktemp("prepared"), "env": proc_env}
-
-
-def _args(env, workdir, *extra) -> list[str]:
-  return [
-    sys.executable,
-    "-m",
-    "vot_jax.train",
-    *RUN,
-    "--manual-dir",
-    str(env["raw"]),
-    "--data-dir",
-    str(env["data"]),
-    "--workdir",
-    str(workdir),
-    *extra,
-  ]
-
-
-def _run(env, workdir, *extra, xla_devices: int | None = None) -> subprocess.CompletedProcess:
-  proc_env = dict(env["env"])
-  if xla_devices:
-    proc_env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={xla_devices}"
-  return subprocess.run(
-    _args(env, workdir, *extra), env=proc_env, capture_output=True, text=True, timeout=600
-  )
-
-
-def _result(proc: subprocess.CompletedProcess) -> dict:
-  assert proc.returncode == 0, proc.stderr[-3000:]
-  return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def test_learning_rate_schedules():
@@ -115,15 +40,8 @@ def test_learning_rate_schedules():
   )
 
 
-@pytest.fixture(scope="module")
-def whole(env, tmp_path_factory):
-  """An uninterrupted run: (workdir, result)."""
-  w = tmp_path_factory.mktemp("whole")
-  return w, _result(_run(env, w))  # also builds the data from --manual-dir
-
-
-def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(env, whole, tmp_path):
-  w, whole = whole
+def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(mini, tiny_run, tmp_path):
+  w, whole = tiny_run  # shared: read only
   assert whole["steps"] == 8 and whole["devices"] == jax.device_count()
   assert whole["pe"] > 0 and whole["num_test_videos"] == 5
 
@@ -139,7 +57,7 @@ def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(env, whole
   # Kill -9 right after the first checkpoint is written, then rerun the same command.
   cut = tmp_path / "cut"
   proc = subprocess.Popen(
-    _args(env, cut), env=env["env"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    mini.train_args(cut), env=mini.env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
   )
   deadline = time.time() + 300
   while not (cut / "checkpoints" / "2").is_dir() and proc.poll() is None:
@@ -148,24 +66,24 @@ def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(env, whole
   os.kill(proc.pid, signal.SIGKILL)
   proc.wait()
   assert not (cut / "result.json").exists()
-  resumed = _result(_run(env, cut))
+  resumed = mini.train_result(cut)
   assert resumed["params_sha256"] == whole["params_sha256"]
   assert resumed["pe"] == whole["pe"]
   steps = [json.loads(x)["step"] for x in (cut / "metrics.jsonl").read_text().splitlines()]
   assert steps == list(range(1, 9))  # nothing lost, nothing logged twice
 
   # The finished run again: nothing to do, same result. Another run here: refused.
-  args = train_cli.build_parser().parse_args(_args(env, cut)[3:])
+  args = train_cli.build_parser().parse_args(mini.train_args(cut)[3:])
   assert train.train(TrainConfig(**vars(args))) == resumed
   with pytest.raises(WorkdirMismatchError, match=r"holds another run.*lr: workdir has"):
     train.train(TrainConfig(**dict(vars(args), lr=1e-3)))
 
 
-def test_init_from_starts_from_another_runs_final_variables(env, whole, tmp_path):
+def test_init_from_starts_from_another_runs_final_variables(mini, tiny_run, tmp_path):
   from vot_jax import evaluate
   from vot_jax.models import create_model
 
-  w, result = whole
+  w, result = tiny_run  # shared: read only
   loaded = train._load_init_variables(str(w), create_model("swin", "tiny"))
   assert checkpoint.params_sha256(loaded) == result["variables_sha256"]
   with pytest.raises(ValueError, match="does not match"):
@@ -173,7 +91,7 @@ def test_init_from_starts_from_another_runs_final_variables(env, whole, tmp_path
   # A fine-tuning run whose steps barely move (lr 1e-20) ends where the other run ended;
   # from a fresh init it would be ~1e-4 away (8 steps of Adam at 1e-5).
   tuned = tmp_path / "tuned"
-  _result(_run(env, tuned, "--init-from", str(w), "--epochs", "1", "--lr", "1e-20"))
+  mini.train_result(tuned, "--init-from", str(w), "--epochs", "1", "--lr", "1e-20")
   before = evaluate.load_trained(w)[1]
   after = evaluate.load_trained(tuned)[1]
   for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True):
@@ -184,11 +102,11 @@ def test_init_from_starts_from_another_runs_final_variables(env, whole, tmp_path
   assert evaluate.load_trained(tuned)[2]["init_from"] == str(w)
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(env, tmp_path):
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(mini, tmp_path):
   # Adam's first update moves every weight by about lr = 1e30: still finite, so step 1 is
   # saved; step 2's loss overflows.
   w = tmp_path / "diverge"
-  proc = _run(env, w, "--lr", "1e30", "--checkpoint-every", "1")
+  proc = mini.train(w, "--lr", "1e30", "--checkpoint-every", "1")
   assert proc.returncode == 1
   assert "loss is nan at step 2: training stopped" in proc.stderr
   assert "the last good checkpoint is step 1" in proc.stderr
@@ -240,13 +158,13 @@ _EIGHT_VS_ONE = textwrap.dedent("""
 """)
 
 
-def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(env, tmp_path):
+def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(mini, tmp_path):
   proc = subprocess.run(
     [sys.executable, "-c", _EIGHT_VS_ONE, str(tmp_path / "ckpt")],
     capture_output=True,
     text=True,
     timeout=600,
-    env=dict(env["env"], XLA_FLAGS="--xla_force_host_platform_device_count=8"),
+    env=dict(mini.env, XLA_FLAGS="--xla_force_host_platform_device_count=8"),
   )
   assert proc.returncode == 0, proc.stderr[-3000:]
   r = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -259,14 +177,14 @@ def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(env, 
 
 
 @pytest.mark.slow
-def test_resume_on_another_device_count_and_two_processes(env, tmp_path):
+def test_resume_on_another_device_count_and_two_processes(mini, tmp_path):
   """8 devices for epoch 1, then 1 device for epoch 2, ends near an uninterrupted run;
   two processes with two devices each train like one process."""
-  ref = _result(_run(env, tmp_path / "ref", "--batch-size", "8", "--epochs", "2"))
+  ref = mini.train_result(tmp_path / "ref", "--batch-size", "8", "--epochs", "2")
   w = tmp_path / "moved"
-  first = _result(_run(env, w, "--batch-size", "8", "--epochs", "1", xla_devices=8))
+  first = mini.train_result(w, "--batch-size", "8", "--epochs", "1", xla_devices=8)
   assert first["devices"] == 8 and first["steps"] == 2
-  second = _result(_run(env, w, "--batch-size", "8", "--epochs", "2"))
+  second = mini.train_result(w, "--batch-size", "8", "--epochs", "2")
   assert second["devices"] == 1 and second["steps"] == 4
   assert second["pe"] == pytest.approx(ref["pe"], rel=1e-4)
 
@@ -278,7 +196,7 @@ def test_resume_on_another_device_count_and_two_processes(env, tmp_path):
   procs = []
   for pid in range(2):
     penv = dict(
-      env["env"],
+      mini.env,
       JAX_COORDINATOR_ADDRESS=f"localhost:{port}",
       JAX_NUM_PROCESSES="2",
       JAX_PROCESS_ID=str(pid),
@@ -286,7 +204,7 @@ def test_resume_on_another_device_count_and_two_processes(env, tmp_path):
     )
     procs.append(
       subprocess.Popen(
-        _args(env, tmp_path / "multi", "--batch-size", "8"),
+        mini.train_args(tmp_path / "multi", "--batch-size", "8"),
         env=penv,
         text=True,
         stdout=subprocess.PIPE,

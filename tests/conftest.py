@@ -1,0 +1,84 @@
+"""Session-scoped fixtures shared by the test files that train or evaluate.
+
+Built once per test session: a simulated mini raw tree (ball_single and
+ball_double, 16 train and 5 test recordings each, 64x36 top frames), a data dir
+with ball_single's records at the tiny preset's 64 px, a subprocess environment
+whose persistent compilation cache every run shares (so only the first run of a
+program compiles it), and one finished tiny training run. ball_double is left
+unbuilt, for the tests that build data on demand.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+# The tiny run every training test starts from: tiny Swin, 2 epochs of 4 steps.
+TINY_RUN = ("--model", "swin", "--preset", "tiny", "--subset", "ball_single", "--epochs", "2",
+            "--batch-size", "4", "--checkpoint-every", "2", "--log-every", "1", "--no-progress")
+
+
+@dataclasses.dataclass(frozen=True)
+class Mini:
+  """The shared data and environment, and how to run `python -m vot_jax.train` on them."""
+
+  raw: Path
+  data: Path
+  env: dict[str, str]
+
+  def train_args(self, workdir: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "vot_jax.train", *TINY_RUN, "--manual-dir", str(self.raw),
+            "--data-dir", str(self.data), "--workdir", str(workdir), *extra]
+
+  def train(self, workdir: Path, *extra: str,
+            xla_devices: int | None = None) -> subprocess.CompletedProcess:
+    env = dict(self.env)
+    if xla_devices:
+      env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={xla_devices}"
+    return subprocess.run(self.train_args(workdir, *extra), env=env, capture_output=True,
+                          text=True, timeout=600)
+
+  def train_result(self, workdir: Path, *extra: str, xla_devices: int | None = None) -> dict:
+    """The result line of a run that must succeed."""
+    proc = self.train(workdir, *extra, xla_devices=xla_devices)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="session")
+def cpu_env(tmp_path_factory) -> dict[str, str]:
+  """Environment for subprocesses: CPU only, one device, one shared compilation cache."""
+  env = dict(os.environ, JAX_PLATFORMS="cpu",
+             JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
+             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+  env.pop("XLA_FLAGS", None)
+  return env
+
+
+@pytest.fixture(scope="session")
+def mini(tmp_path_factory, cpu_env) -> Mini:
+  from tfds_cloudgripper.simulate import simulate_dataset
+  from tfds_cloudgripper.subsets import get_subset
+  from vot_jax import data
+
+  raw = tmp_path_factory.mktemp("mini_raw")
+  simulate_dataset(raw, [get_subset("ball_single"), get_subset("ball_double")], n_train=16,
+                   n_test=5, seed=0, top_size=(64, 36), bottom_size=(160, 120), progress=False)
+  records = tmp_path_factory.mktemp("mini_records")
+  data.prepare("ball_single", image_size=64, data_dir=str(records), manual_dir=str(raw))
+  return Mini(raw, records, cpu_env)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(mini, tmp_path_factory) -> tuple[Path, dict]:
+  """(workdir, result) of an uninterrupted TINY_RUN. Shared: a test that writes into
+  it copies it first (run directories are relocatable)."""
+  workdir = tmp_path_factory.mktemp("tiny_run")
+  return workdir, mini.train_result(workdir)
+
