@@ -1,13 +1,18 @@
-"""Forward+backward time of the VOT models.
+"""Time of the training step of the VOT models: the step `vot_jax.train` runs.
+
+That is `train.make_train_step` jitted by `train.jit_train_step`: forward and backward
+of the PE loss in training mode (dropout from a threefry key folded with the step,
+batch statistics), the Adam update, the state donated.
 
 CPU (default without a GPU): seconds per video (batch 1, 25 frames) for each variant at the
-paper and tiny presets, float32, median of --repeats runs after compiling; the paper numbers
-are compared with the reference PyTorch code's (quoted, not measured here).
+paper and tiny presets, float32, median of --repeats steps after compiling.
 
 GPU (--gpu, default when JAX's backend is a GPU): videos/s and model FLOP utilisation
 (XLA cost-analysis FLOPs of the step / time / the chip's dense bf16 peak) at several batch
 sizes, bfloat16 compute with float32 parameters, stopping new configurations after
 --budget-s seconds so the whole run stays under 5 minutes.
+
+Every number is measured in this run; nothing is compared with figures from elsewhere.
 
 Run: .venv/bin/python bench/model_step.py [--gpu] [--variants ...] [--presets ...]
 """
@@ -19,80 +24,65 @@ import time
 from collections.abc import Sequence
 
 import jax
-import jax.numpy as jnp
+import numpy as np
 from machine import cpu_description
 
-from vot_jax.models import PRESETS, VARIANTS, create_model
+from vot_jax import parallel, train
+from vot_jax.config import GRID, PRESETS, VARIANTS, TrainConfig
+from vot_jax.models import create_model
 
-# Reference PyTorch 2.13 float32, one 25x224x224 video, forward+backward on a 2-core CPU
-# (REFERENCE.md): quoted, not measured here. MaxViT-2 has MaxViT's cost.
-REFERENCE_CPU_S = {"maxvit": 35.0, "maxvit2": 35.0, "swin": 30.0}
 # Dense bf16 peak FLOP/s by device kind substring.
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 
 
 def make_step(model, batch: int, frames: int):
-  """A jitted forward+backward (MSE loss, training mode) and its inputs."""
+  """The jitted training step (as `vot_jax.train` builds it), a fresh state and a batch."""
+  mesh = parallel.make_mesh()
+  config = TrainConfig(workdir="unused", variant=model.variant)
+  optimizer = train.make_optimizer(config, train.learning_rate_schedule(config, 1))
+  state = train.init_state(model, optimizer, 0, mesh)
+  step = train.jit_train_step(train.make_train_step(model, optimizer), state, mesh)
+  rng = np.random.default_rng(0)
   s = model.image_size
-  video = jax.random.randint(jax.random.key(0), (batch, frames, s, s, 3), 0, 256)
-  video = video.astype(jnp.uint8)
-  target = jnp.zeros((batch, 12, 16), jnp.float32)
-  key = jax.random.key(0, impl="rbg")
-  variables = jax.jit(model.init)({"params": key}, video[:, :1])
-  params = variables["params"]
-  others = {k: v for k, v in variables.items() if k != "params"}
-
-  def loss(params, others, video, target, key):
-    out, updates = model.apply(
-      {"params": params, **others},
-      video,
-      train=True,
-      rngs={"dropout": key},
-      mutable=["batch_stats"],
-    )
-    return jnp.mean((out - target) ** 2), updates
-
-  step = jax.jit(jax.value_and_grad(loss, has_aux=True))
-  args = (params, others, video, target, key)
-  return step, args
+  host = {"video": rng.integers(0, 256, (batch, frames, s, s, 3), dtype=np.uint8),
+          "label": (rng.random((batch, *GRID)) < 0.2).astype(np.float32)}
+  return step, state, parallel.to_global(host, mesh)
 
 
-def time_step(step, args, repeats: int) -> tuple[float, list[float], float]:
-  """(compile seconds, per-run seconds, FLOPs per call)."""
+def time_step(step, state, batch, repeats: int) -> tuple[float, list[float], float]:
+  """(compile seconds, per-step seconds, FLOPs per step). The state is donated: each
+  step consumes the last one's."""
   t = time.perf_counter()
-  compiled = step.lower(*args).compile()
+  compiled = step.lower(state, batch).compile()
   compile_s = time.perf_counter() - t
   cost = compiled.cost_analysis()
   cost = cost[0] if isinstance(cost, list | tuple) else cost
-  jax.block_until_ready(compiled(*args))  # warm-up
+  state, metrics = compiled(state, batch)  # warm-up
+  jax.block_until_ready(metrics)
   runs = []
   for _ in range(repeats):
     t = time.perf_counter()
-    jax.block_until_ready(compiled(*args))
+    state, metrics = compiled(state, batch)
+    jax.block_until_ready((state, metrics))
     runs.append(time.perf_counter() - t)
   return compile_s, runs, float(cost["flops"])
 
 
 def run_cpu(variants: Sequence[str], presets: Sequence[str], frames: int, repeats: int) -> None:
-  print(f"CPU forward+backward, float32, batch 1, {frames} frames, median of {repeats}")
+  print(f"CPU training step, float32, batch 1, {frames} frames, median of {repeats}")
   print(
     f"{'variant':<8s} {'preset':<6s} {'compile s':>9s} {'s/video':>9s} {'runs':<24s} "
-    f"{'GFLOP':>7s} {'GFLOP/s':>8s}  vs reference (quoted)"
+    f"{'GFLOP':>7s} {'GFLOP/s':>8s}"
   )
   for preset in presets:
     for variant in variants:
       model = create_model(variant, preset)
-      step, args = make_step(model, 1, frames)
-      compile_s, runs, flops = time_step(step, args, repeats)
+      compile_s, runs, flops = time_step(*make_step(model, 1, frames), repeats)
       med = statistics.median(runs)
-      ratio = ""
-      if preset == "paper" and frames == 25:
-        ref = REFERENCE_CPU_S[variant]
-        ratio = f"{ref:.0f} s quoted -> {ref / med:.2f}x faster"
       print(
         f"{variant:<8s} {preset:<6s} {compile_s:>9.1f} {med:>9.3f} "
         f"{' '.join(f'{r:.3f}' for r in runs):<24s} {flops / 1e9:>7.1f} "
-        f"{flops / med / 1e9:>8.1f}  {ratio}",
+        f"{flops / med / 1e9:>8.1f}",
         flush=True,
       )
 
@@ -110,7 +100,7 @@ def run_gpu(
     peak = next((v for k, v in PEAK_BF16.items() if k in kind), None)
   peak_txt = f"{peak / 1e12:.0f} TFLOP/s" if peak else "unknown (pass --peak-tflops)"
   print(
-    f"GPU {kind}: forward+backward, bfloat16 compute, float32 params, {frames} frames, "
+    f"GPU {kind}: training step, bfloat16 compute, float32 params, {frames} frames, "
     f"paper preset, median of {repeats}; bf16 dense peak {peak_txt}"
   )
   print(
@@ -125,8 +115,7 @@ def run_gpu(
         print(f"{variant:<8s} {batch:>5d}  skipped: past the {budget_s:.0f} s budget")
         continue
       try:
-        step, args = make_step(model, batch, frames)
-        compile_s, runs, flops = time_step(step, args, repeats)
+        compile_s, runs, flops = time_step(*make_step(model, batch, frames), repeats)
       except (jax.errors.JaxRuntimeError, MemoryError) as e:  # e.g. out of memory: go on
         print(f"{variant:<8s} {batch:>5d}  failed: {type(e).__name__}: {str(e)[:120]}")
         continue
