@@ -109,9 +109,11 @@ class RunDir:
     """config.json exists (even if unreadable: --overwrite replaces it)."""
     return self.config_file.exists()
 
-  def write_config(self, config: TrainConfig) -> None:
+  def write_config(self, config: TrainConfig, **extra: Any) -> None:
+    """config.json for `config`; `extra` keys (e.g. where imported weights came from)
+    are stored beside "identity" and "config"."""
     fsutil.atomic_write_json(self.config_file,
-                             {"identity": self._stored(config.identity()),
+                             {**extra, "identity": self._stored(config.identity()),
                               "config": self._stored(dataclasses.asdict(config))})
 
   def read_config(self) -> dict[str, Any]:

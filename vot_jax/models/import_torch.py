@@ -513,24 +513,18 @@ def _sha256(path: str) -> str:
 def write_workdir(workdir: str, model: VOT, variables: Any, *, preset: str, subset: str,
                   source: str, overwrite: bool = False) -> None:
   """A finished-run workdir (config.json, variables/) holding imported weights."""
-  import orbax.checkpoint as ocp
+  from vot_jax import checkpoint
+  from vot_jax.config import TrainConfig
+  from vot_jax.rundir import RunDir
 
-  from vot_jax import evaluate, fsutil, train
-
-  config_path = os.path.join(workdir, "config.json")
-  if os.path.exists(config_path) and not overwrite:
+  run = RunDir(workdir)
+  if run.holds_a_run() and not overwrite:
     raise ValueError(f"{workdir} already holds a run; use another --workdir or --overwrite")
-  config = train.TrainConfig(workdir=workdir, model=model.variant, preset=preset, subset=subset,
-                             precision="float32", overwrite=overwrite)
-  os.makedirs(workdir, exist_ok=True)
-  with ocp.StandardCheckpointer() as ckpt:
-    ckpt.save(os.path.abspath(os.path.join(workdir, evaluate.VARIABLES_DIR)), variables,
-              force=True)
-  fsutil.atomic_write_json(config_path, {
-    "identity": config.identity(),
-    "config": dataclasses.asdict(config),
-    "imported_from": {"state_dict": os.path.abspath(source), "sha256": _sha256(source)},
-  })
+  config = TrainConfig(workdir=workdir, variant=model.variant, preset=preset, subset=subset,
+                       precision="float32", overwrite=overwrite)
+  checkpoint.save_variables(run.variables_dir, variables)
+  run.write_config(config, imported_from={"state_dict": os.path.abspath(source),
+                                          "sha256": _sha256(source)})
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -555,7 +549,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   except (FileNotFoundError, ValueError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  print(json.dumps({"workdir": args.workdir, "model": model.variant, "subset": args.subset}))
+  print(json.dumps({"workdir": args.workdir, "variant": model.variant, "subset": args.subset}))
   return 0
 
 
