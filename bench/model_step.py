@@ -71,7 +71,7 @@ def time_step(step, state, batch, repeats: int) -> tuple[float, list[float], flo
 def run_cpu(variants: Sequence[str], presets: Sequence[str], frames: int, repeats: int) -> None:
   print(f"CPU training step, float32, batch 1, {frames} frames, median of {repeats}")
   print(
-    f"{'variant':<8s} {'preset':<6s} {'compile s':>9s} {'s/video':>9s} {'runs':<24s} "
+    f"{'variant':<11s} {'preset':<6s} {'compile s':>9s} {'s/video':>9s} {'runs':<24s} "
     f"{'GFLOP':>7s} {'GFLOP/s':>8s}"
   )
   for preset in presets:
@@ -80,7 +80,7 @@ def run_cpu(variants: Sequence[str], presets: Sequence[str], frames: int, repeat
       compile_s, runs, flops = time_step(*make_step(model, 1, frames), repeats)
       med = statistics.median(runs)
       print(
-        f"{variant:<8s} {preset:<6s} {compile_s:>9.1f} {med:>9.3f} "
+        f"{variant:<11s} {preset:<6s} {compile_s:>9.1f} {med:>9.3f} "
         f"{' '.join(f'{r:.3f}' for r in runs):<24s} {flops / 1e9:>7.1f} "
         f"{flops / med / 1e9:>8.1f}",
         flush=True,
@@ -104,7 +104,7 @@ def run_gpu(
     f"paper preset, median of {repeats}; bf16 dense peak {peak_txt}"
   )
   print(
-    f"{'variant':<8s} {'batch':>5s} {'compile s':>9s} {'step s':>8s} {'videos/s':>9s} "
+    f"{'variant':<11s} {'batch':>5s} {'compile s':>9s} {'step s':>8s} {'videos/s':>9s} "
     f"{'TFLOP/s':>8s} {'MFU':>6s}"
   )
   start = time.perf_counter()
@@ -112,18 +112,18 @@ def run_gpu(
     model = create_model(variant, "paper", dtype="bfloat16")
     for batch in batches:
       if time.perf_counter() - start > budget_s:
-        print(f"{variant:<8s} {batch:>5d}  skipped: past the {budget_s:.0f} s budget")
+        print(f"{variant:<11s} {batch:>5d}  skipped: past the {budget_s:.0f} s budget")
         continue
       try:
         compile_s, runs, flops = time_step(*make_step(model, batch, frames), repeats)
       except (jax.errors.JaxRuntimeError, MemoryError) as e:  # e.g. out of memory: go on
-        print(f"{variant:<8s} {batch:>5d}  failed: {type(e).__name__}: {str(e)[:120]}")
+        print(f"{variant:<11s} {batch:>5d}  failed: {type(e).__name__}: {str(e)[:120]}")
         continue
       med = statistics.median(runs)
       rate = flops / med
       mfu = f"{rate / peak:6.1%}" if peak else "   n/a"
       print(
-        f"{variant:<8s} {batch:>5d} {compile_s:>9.1f} {med:>8.4f} {batch / med:>9.1f} "
+        f"{variant:<11s} {batch:>5d} {compile_s:>9.1f} {med:>8.4f} {batch / med:>9.1f} "
         f"{rate / 1e12:>8.1f} {mfu}",
         flush=True,
       )
