@@ -1,10 +1,17 @@
 """The cloudgripper_push builder: registration, configs, both file formats, bad input."""
 
+import ctypes
 import json
+import math
+import os
+import re
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
+import threading
+import time
 from pathlib import Path
 from typing import ClassVar
 
@@ -16,7 +23,7 @@ import tensorflow_datasets as tfds
 import tfds_cloudgripper
 from tfds_cloudgripper import build as build_lib
 from tfds_cloudgripper import layout, tracking
-from tfds_cloudgripper.cloudgripper_push import Builder, BuildError, CloudgripperPushConfig
+from tfds_cloudgripper.cloudgripper_push import Builder, BuildError, CloudgripperPushConfig, decode
 from tfds_cloudgripper.labels import occupancy_grid, read_position_file
 from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import SUBSET_NAMES, get_subset
@@ -371,6 +378,133 @@ def test_build_cli_builds_then_reuses(raw, tmp_path, capsys):
   assert build_lib.main([*argv[:2], "--manual-dir", str(tmp_path / "none"),
                          "--data-dir", str(tmp_path / "d2")]) == 1
   assert "does not exist" in capsys.readouterr().err
+
+
+# The builder decodes in worker processes only with more than one core (one per core).
+needs_two_cores = pytest.mark.skipif(
+    (os.cpu_count() or 1) < 2, reason="one core: the builder decodes in its own process")
+
+
+def _readme_example(data_dir: Path, manual_dir: Path) -> str:
+  """The README's real-data example, verbatim but for its two paths."""
+  blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+  [code] = [b for b in blocks if "download_and_prepare" in b]
+  for path, ours in (("~/tensorflow_datasets", data_dir), ("/data/CloudGripper-Push-1K", manual_dir)):
+    assert path in code
+    code = code.replace(path, str(ours))
+  return code
+
+
+def _run_user(argv: list[str], cwd: Path, timeout: float = 240) -> str:
+  """Runs a user's command with this checkout importable; a hang fails after `timeout` s."""
+  env = {**os.environ, "PYTHONPATH": str(ROOT)}
+  env.pop(layout.FOLDER_MAP_ENV, None)
+  proc = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  return proc.stdout
+
+
+@needs_two_cores
+@pytest.mark.parametrize("how", ["plain script", "python -c"])
+def test_readme_example_builds_from_a_plain_script_and_python_c(how, raw, tmp_path):
+  # The script has no `if __name__ == "__main__":` guard, as most are written: the decoding
+  # workers must not run it again. `python -c` has no __main__ file at all (as a notebook).
+  code = _readme_example(tmp_path / "data", raw) + "print(len(src))\n"
+  script = tmp_path / "example.py"
+  script.write_text(code)
+  argv = [sys.executable, *((str(script),) if how == "plain script" else ("-c", code))]
+  assert _run_user(argv, tmp_path).split()[-1] == str(N_TRAIN)
+  assert (tmp_path / "data/cloudgripper_push/ball_single/1.0.0/skipped.json").is_file()
+
+
+@needs_two_cores
+def test_build_cli_decodes_with_worker_processes(raw, tmp_path):
+  argv = [sys.executable, "-m", "tfds_cloudgripper.build", "--subset", "ball_single",
+          "--manual-dir", str(raw), "--data-dir", str(tmp_path / "data"), "--image-size", "16",
+          "--workers", "2"]
+  assert _run_user(argv, tmp_path).strip().endswith(f"train: {N_TRAIN}, test: {N_TEST})")
+
+
+@needs_two_cores
+@pytest.mark.slow  # imports TensorFlow (about 10 s)
+def test_tfds_load_builds_from_a_plain_script(raw, tmp_path):
+  script = tmp_path / "load.py"
+  script.write_text(textwrap.dedent(f"""\
+      import tensorflow_datasets as tfds
+      import tfds_cloudgripper
+      ds = tfds.load("cloudgripper_push/ball_single", split="test", data_dir={str(tmp_path)!r},
+                     download_and_prepare_kwargs={{"download_config":
+                         tfds.download.DownloadConfig(manual_dir={str(raw)!r})}})
+      print(len(list(ds)))
+      """))
+  assert _run_user([sys.executable, str(script)], tmp_path).split()[-1] == str(N_TEST)
+
+
+def _decode_workers(parent: int) -> list[int]:
+  """Pids of the decode workers that `parent` started, oldest first."""
+  pids = []
+  for stat in Path("/proc").glob("[0-9]*/stat"):
+    try:
+      ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+      cmdline = (stat.parent / "cmdline").read_bytes()
+    except (OSError, IndexError, ValueError):
+      continue  # it ended while we looked
+    if ppid == parent and b"decode import serve" in cmdline:
+      pids.append(int(stat.parent.name))
+  return sorted(pids)
+
+
+@needs_two_cores
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds workers in /proc")
+def test_a_killed_worker_fails_the_build_within_seconds_naming_the_recording(raw, tmp_path):
+  killed = {}
+
+  def kill_the_first_worker():
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (pids := _decode_workers(os.getpid())):
+      time.sleep(0.005)
+    if pids:  # killed at once, so it still holds its first recording
+      os.kill(pids[0], signal.SIGKILL)
+      killed.update(pid=pids[0], at=time.monotonic())
+
+  killer = threading.Thread(target=kill_the_first_worker)
+  killer.start()
+  try:
+    with pytest.raises(BuildError) as err:
+      _build(_config(), raw, tmp_path, num_workers=2)
+  finally:
+    killer.join()
+  late = time.monotonic() - killed["at"]
+  message = str(err.value)
+  first_two = [r.id for r in layout.find_recordings(raw, "ball_single")[:2]]
+  assert re.search(rf"decoding ({'|'.join(map(re.escape, first_two))}) failed: decode worker "
+                   rf"pid {killed['pid']} was killed by SIGKILL", message), message
+  assert late < 5, f"the build failed {late:.1f} s after the kill"
+  assert not _decode_workers(os.getpid())  # the other worker is gone too
+  assert not (tmp_path / "cloudgripper_push/ball_single_test/1.0.0").exists()
+
+
+@pytest.mark.parametrize("fn,job,cause", [
+    (os._exit, 3, "exited with status 3"),
+    (ctypes.string_at, 0, "was killed by SIGSEGV"),  # reads address 0: a crash in C code
+    (time.sleep, 60, "was stopped: no result after 2 s"),
+])
+def test_decode_pool_names_the_job_of_a_worker_that_dies_or_stalls(fn, job, cause):
+  start = time.monotonic()
+  with decode.DecodePool(2, job_timeout_s=2 if fn is time.sleep else 60) as pool:
+    results = pool.imap(fn, [job])
+    with pytest.raises(decode.WorkerDied, match=rf"decode worker pid \d+ {cause}") as err:
+      next(results)
+  assert err.value.job == job
+  assert time.monotonic() - start < 15  # worker start-up included
+
+
+def test_decode_pool_yields_in_order_whatever_finishes_first():
+  with decode.DecodePool(2) as pool:
+    assert list(pool.imap(math.sqrt, [16.0, 1.0, 4.0, 9.0, 0.0])) == [4.0, 1.0, 2.0, 3.0, 0.0]
+    assert list(pool.imap(math.sqrt, [])) == []
+    pids = pool.pids
+  assert len(pids) == 2 and not any(Path(f"/proc/{p}").exists() for p in pids)
 
 
 class CloudgripperPushDummyDataTest(tfds.testing.DatasetBuilderTestCase):

@@ -15,7 +15,8 @@ Memory stays flat in the number of recordings:
   frames to files under the incomplete dataset directory and examples name
   them (tfds.features.Image reads a path when it encodes); only file names and
   the small arrays stay in memory. A shard's files are deleted once it is written.
-* At most 2 x workers decoded recordings are in flight (decode.DecodePool).
+* At most 2 x workers decoded recordings are in flight (decode.DecodePool, whose
+  worker processes never import the caller's __main__: plain scripts work).
 
 This module must not use `os` or `open` (DatasetBuilderTestCase forbids them
 here); file access goes through epath and the helper modules.
@@ -307,8 +308,15 @@ class Builder(tfds.core.ShardBasedBuilder):
     shard_dir = self._frames_root / f"{self._shards_started:05d}"
     shard_dir.mkdir(parents=True)
     jobs = [(r, spec, str(shard_dir / f"{i:05d}")) for i, r in enumerate(recordings)]
-    for rec, (example, skip) in zip(recordings, pool.imap(decode.decode_or_skip, jobs),
-                                    strict=True):
+    outcomes = pool.imap(decode.decode_or_skip, jobs)
+    for rec in recordings:
+      try:
+        example, skip = next(outcomes)
+      except decode.WorkerDied as e:
+        # Not a bad recording to skip: the process died (killed, out of memory, a crash in
+        # OpenCV), and whatever killed it may kill the next one too.
+        raise BuildError(f"cloudgripper_push/{self.builder_config.name}: decoding "
+                         f"{e.job[0].id} failed: {e}") from e
       if example is None:
         kind, reason = skip
         logging.warning("skipping %s: %s", rec.id, reason)
