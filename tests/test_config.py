@@ -66,3 +66,9 @@ def test_sweep_fields_are_checked_by_the_same_rule():
   assert config.check("precision", "fp16").startswith("'fp16' is not allowed")
   assert config.check("lr", None) is None and config.check("epochs", None) is not None
   assert config.default("data_dir") == config.default_data_dir()
+
+
+def test_other_commands_take_single_fields_as_flags():
+  parser = config.add_flags(argparse.ArgumentParser(), ("data_dir", "workers"))
+  assert vars(parser.parse_args([])) == {"data_dir": config.default_data_dir(), "workers": 0}
+  assert vars(parser.parse_args(["--workers", "2"]))["workers"] == 2

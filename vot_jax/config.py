@@ -13,7 +13,7 @@ import argparse
 import dataclasses
 import os
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from tfds_cloudgripper.labels import GRID_HW
@@ -162,10 +162,13 @@ def _bounds(meta: Mapping[str, Any]) -> str:
   return " " + " and ".join(parts) if parts else ""
 
 
-def add_flags(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+def add_flags(parser: argparse.ArgumentParser,
+              names: Sequence[str] | None = None) -> argparse.ArgumentParser:
   """One flag per TrainConfig field (`--batch-size` for batch_size), defaults
-  and help from the field; `vars(parser.parse_args())` is TrainConfig's kwargs."""
-  for name, f in _FIELDS.items():
+  and help from the field; `vars(parser.parse_args())` is TrainConfig's kwargs.
+  `names`: only these fields (other commands that share a setting)."""
+  for name in _FIELDS if names is None else names:
+    f = _FIELDS[name]
     meta, kind, flag = f.metadata, _base_type(name), "--" + name.replace("_", "-")
     if kind is bool:
       negative = default(name)

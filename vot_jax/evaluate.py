@@ -24,7 +24,7 @@ import numpy as np
 from tfds_cloudgripper.cli import quiet_tfds_notices
 from tfds_cloudgripper.progress import Progress
 from vot_jax import checkpoint, data, parallel
-from vot_jax.config import default_data_dir
+from vot_jax import config as config_lib
 from vot_jax.programs import ProgramCache, model_key
 from vot_jax.rundir import RunDir
 
@@ -182,14 +182,10 @@ def main(argv: Sequence[str] | None = None) -> int:
       "a JSON line with pe and writes WORKDIR/eval/SUBSET.json and .npz (pred, label, id).")
   parser.add_argument("--workdir", required=True, help="a finished `python -m vot_jax.train` run")
   parser.add_argument("--subset", required=True, help="test split of this sub-dataset")
-  parser.add_argument("--data-dir", default=default_data_dir(),
-                      help="prepared datasets (default: $TFDS_DATA_DIR or ~/tensorflow_datasets)")
-  parser.add_argument("--manual-dir", default=None,
-                      help="raw recordings, to prepare the subset if it is missing")
   parser.add_argument("--batch-size", type=int, default=None,
                       help="global eval batch (default: the training batch, rounded up to a "
                       "multiple of the device count)")
-  parser.add_argument("--workers", type=int, default=0, help="input worker processes")
+  config_lib.add_flags(parser, ("data_dir", "manual_dir", "workers"))  # as training has them
   args = parser.parse_args(argv)
   quiet_tfds_notices()
   parallel.initialize_distributed()
