@@ -97,3 +97,14 @@ def test_maxvit2_ref_is_shown_beside_the_papers_maxvit2_numbers():
   assert "| VOT-MaxViT-2 (reference merge) | 421/-- | 542/18 |" in text
   text = report.table2_markdown([], "scratch", ["maxvit2_ref"])
   assert "| VOT-MaxViT-2 (reference merge) | 1308 | 783 |" in text
+
+
+def test_importing_report_loads_no_training_stack():
+  import subprocess
+  import sys
+
+  code = ("import sys, vot_jax.report; "
+          "print(sorted({m.split('.')[0] for m in sys.modules} & {'jax', 'optax', 'orbax', 'flax'}))")
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+  assert out.returncode == 0, out.stderr
+  assert out.stdout.strip() == "[]"

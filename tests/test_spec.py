@@ -164,3 +164,14 @@ def test_maxvit2_ref_is_a_variant_a_spec_can_name(tmp_path):
   s = spec.load_spec(path)
   assert s.variants == {"maxvit2_ref": 1e-4}
   assert {c.variant for c in spec.plan(s).train} == {"maxvit2_ref"}
+
+
+def test_importing_spec_loads_no_training_stack():
+  import subprocess
+  import sys
+
+  code = ("import sys, vot_jax.spec; "
+          "print(sorted({m.split('.')[0] for m in sys.modules} & {'jax', 'optax', 'orbax', 'flax'}))")
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+  assert out.returncode == 0, out.stderr
+  assert out.stdout.strip() == "[]"
