@@ -10,6 +10,12 @@ from vot_jax import spec
 SWEEPS = Path(__file__).resolve().parents[1] / "sweeps"
 
 
+@pytest.fixture(autouse=True)
+def _real_data_env(monkeypatch, tmp_path):
+  """The shipped real-data specs name their raw tree by $CLOUDGRIPPER_MANUAL_DIR."""
+  monkeypatch.setenv("CLOUDGRIPPER_MANUAL_DIR", str(tmp_path / "raw"))
+
+
 def _minimal(**overrides):
   raw = {
       "name": "t",
@@ -175,3 +181,26 @@ def test_importing_spec_loads_no_training_stack():
   out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
   assert out.returncode == 0, out.stderr
   assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("key, value, name, what", [
+    ("manual_dir", "${CLOUDGRIPPER_MANUAL_DIR}", "CLOUDGRIPPER_MANUAL_DIR",
+     "the raw recordings tree"),
+    ("manual_dir", "$NOT_SET_ANYWHERE/push", "NOT_SET_ANYWHERE", "the raw recordings tree"),
+    ("data_dir", "~/${NOT_SET_ANYWHERE}", "NOT_SET_ANYWHERE", "the prepared datasets"),
+])
+def test_an_unset_variable_in_a_path_is_named(monkeypatch, key, value, name, what):
+  monkeypatch.delenv("CLOUDGRIPPER_MANUAL_DIR")
+  monkeypatch.delenv("NOT_SET_ANYWHERE", raising=False)
+  raw = _minimal()
+  raw["data"] = {"data_dir": "d", "manual_dir": "raw", key: value}
+  with pytest.raises(spec.SpecError,
+                     match=rf"data\.{key}: environment variable {name} is not set; set it to {what}"):
+    spec.parse_spec(raw)
+
+
+def test_a_shipped_spec_without_its_variable_fails_naming_it(monkeypatch):
+  monkeypatch.delenv("CLOUDGRIPPER_MANUAL_DIR")
+  with pytest.raises(spec.SpecError, match=r"zero_shot\.yaml: data\.manual_dir: environment "
+                     r"variable CLOUDGRIPPER_MANUAL_DIR is not set"):
+    spec.load_spec(SWEEPS / "zero_shot.yaml")

@@ -173,8 +173,9 @@ def test_failed_cell_is_recorded_and_the_rest_goes_on(shared):
   assert len(_records(workdir)) == 5  # every evaluation that did not need the failed cell
 
 
-def test_dry_run_plan_and_slurm_script(shared, tmp_path):
+def test_dry_run_plan_and_slurm_script(shared, tmp_path, monkeypatch):
   spec_path = Path(__file__).resolve().parents[1] / "sweeps" / "zero_shot.yaml"
+  monkeypatch.setenv("CLOUDGRIPPER_MANUAL_DIR", str(tmp_path / "raw"))
   out = subprocess.run(
     [
       sys.executable,
@@ -187,7 +188,7 @@ def test_dry_run_plan_and_slurm_script(shared, tmp_path):
       "--workdir",
       str(tmp_path),
     ],
-    env=shared["env"],
+    env=dict(shared["env"], CLOUDGRIPPER_MANUAL_DIR=str(tmp_path / "raw")),
     capture_output=True,
     text=True,
     timeout=600,
@@ -217,6 +218,18 @@ def test_dry_run_plan_and_slurm_script(shared, tmp_path):
   text = script.read_text()
   assert "#SBATCH --array=0-5" in text and "#SBATCH --gpus-per-node=8" in text
   assert "--shard ${SLURM_ARRAY_TASK_ID}/6" in text
+
+
+def test_dry_run_refuses_an_unset_variable(tmp_path, capsys, monkeypatch):
+  monkeypatch.delenv("ANY_UNSET", raising=False)
+  raw = json.loads(json.dumps(SPEC))
+  raw["data"] = {"data_dir": "${ANY_UNSET}/tfds", "manual_dir": "raw"}
+  path = tmp_path / "unset.yaml"
+  path.write_text(yaml.safe_dump(raw))
+  assert sweep.main([str(path), "--dry-run"]) == 2
+  err = capsys.readouterr().err
+  assert "data.data_dir: environment variable ANY_UNSET is not set" in err
+  assert "set it to the prepared datasets" in err
 
 
 def test_bad_spec_exits_2_naming_the_key(tmp_path, capsys):

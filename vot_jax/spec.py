@@ -13,6 +13,7 @@ import dataclasses
 import fnmatch
 import hashlib
 import os
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -211,6 +212,27 @@ def _size(value: Any, where: str) -> tuple[int, int]:
   return (_int(value[0], f"{where}[0]", 8), _int(value[1], f"{where}[1]", 8))
 
 
+# What each path of a spec's data block points to, for error messages.
+PATH_MEANINGS = {
+    "data_dir": "the prepared datasets (a TFDS data dir; built there when missing)",
+    "manual_dir": "the raw recordings tree (<Object>/<Background>/<session>/robotCR<NN>/"
+                  "{Video,Bottom_Video,Position,Test}), e.g. the CloudGripper-Push-1K download",
+}
+_VARIABLE = re.compile(r"\$(?:\{([^}]*)\}|([A-Za-z_][A-Za-z0-9_]*))")
+
+
+def expand_path(value: str, where: str, meaning: str) -> Path:
+  """`value` with $VARS and ~ expanded. $VARS let one spec serve every user's copy of
+  the data; an unset one is an error naming it (os.path.expandvars would leave it in
+  the path, which then names a directory that does not exist)."""
+  for match in _VARIABLE.finditer(value):
+    name = match.group(1) if match.group(1) is not None else match.group(2)
+    if name not in os.environ:
+      raise SpecError(f"{where}: environment variable {name} is not set; set it to {meaning} "
+                      f"(e.g. {name}=/path/to/it python -m vot_jax.sweep ...)")
+  return Path(os.path.expandvars(value)).expanduser()
+
+
 def _data(raw: Any, base: Path) -> DataSpec:
   raw = _require(raw, "data")
   _check_keys(raw, "data", ("builder", "data_dir", "manual_dir", "simulate"), ("data_dir",))
@@ -235,8 +257,7 @@ def _data(raw: Any, base: Path) -> DataSpec:
   def path(key: str) -> str:
     if not isinstance(raw[key], str) or not raw[key]:
       raise SpecError(f"data.{key}: expected a path")
-    # $VARS let one spec serve every user's copy of the real data.
-    return str((base / Path(os.path.expandvars(raw[key])).expanduser()).resolve())
+    return str((base / expand_path(raw[key], f"data.{key}", PATH_MEANINGS[key])).resolve())
 
   return DataSpec(data_dir=path("data_dir"),
                   manual_dir=path("manual_dir") if "manual_dir" in raw else None,
