@@ -1,8 +1,12 @@
-"""Tables and plots from evaluation records, checked against hand-computed GPs."""
+"""Tables and plots from evaluation records, checked against hand-computed GPs; the
+report of any valid spec renders from any part of its results."""
 
 import numpy as np
+from hypothesis import HealthCheck, assume, example, given, settings
+from hypothesis import strategies as st
 
 from vot_jax import report
+from vot_jax import spec as spec_lib
 
 
 def _record(variant, train, test, pe, group="scratch", size=None, source=None):
@@ -108,3 +112,94 @@ def test_importing_report_loads_no_training_stack():
   out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
   assert out.returncode == 0, out.stderr
   assert out.stdout.strip() == "[]"
+
+
+# --------------------------------------------------------------------------
+# Any valid spec, any subset of its results: the report renders.
+
+_POOL = ("ball_single", "ball_double", "ball_quintuple", "foam_single", "cube_single",
+         "icosahedron_single", "icosahedron_quintuple", "icosahedron_quintuple_static",
+         "ball_green_single")
+
+
+@st.composite
+def _raw_specs(draw):
+  """Spec documents as a user might write them: one or two groups from scratch, maybe
+  fine-tuning groups from them, evaluations of any group by `self` and/or `pairs`."""
+  subsets = st.lists(st.sampled_from(_POOL), min_size=1, max_size=4, unique=True)
+  train = [{"name": "scratch", "subsets": draw(subsets)}]
+  if draw(st.booleans()):
+    train.append({"name": "other", "subsets": draw(subsets)})
+  for i in range(draw(st.integers(0, 2))):
+    source = draw(st.sampled_from(train))  # a fine-tuning group too: the validator decides
+    sources = draw(st.lists(st.sampled_from(list(source["subsets"])), min_size=1, unique=True))
+    targets = draw(st.lists(st.sampled_from(_POOL), min_size=len(sources),
+                            max_size=len(sources)))
+    train.append({"name": f"tune{i}", "from": source["name"],
+                  "subsets": dict(zip(sources, targets, strict=True)),
+                  "sizes": {"default": draw(st.lists(st.integers(1, 9), min_size=1,
+                                                     max_size=3))}})
+  evals = []
+  for group in train:
+    trained_on = list(group["subsets"].values() if "from" in group else group["subsets"])
+    pairs = draw(st.lists(st.tuples(st.sampled_from(trained_on), st.sampled_from(_POOL)),
+                          max_size=3, unique=True))
+    self_eval = draw(st.booleans())
+    if self_eval or pairs:
+      evals.append({"train": group["name"], "self": self_eval, "pairs": [list(p) for p in pairs]})
+  return {
+      "name": "h", "data": {"data_dir": "d", "simulate": {"subsets": "all", "train": 2, "test": 1}},
+      "models": {"preset": "tiny", "variants": draw(st.lists(
+          st.sampled_from(("maxvit", "maxvit2", "maxvit2_ref", "swin")), min_size=1,
+          max_size=2, unique=True))},
+      "experiments": {"train": train, "eval": evals or [{"train": "scratch", "self": True}]},
+      "reports": draw(st.lists(st.sampled_from(spec_lib.REPORTS), unique=True)),
+  }
+
+
+def _record_of(p, e, pe: float) -> dict:
+  """The fields of a sweep's record (sweep.run_eval_cells) that the report reads."""
+  cell = next(c for c in p.train if c.id == e.train)
+  return {"variant": cell.variant, "train": cell.train_label, "train_subset": cell.subset,
+          "train_group": cell.group, "finetune_size": cell.max_train_examples,
+          "source_subset": cell.source_subset, "test": e.test, "pe": pe,
+          "train_cell": cell.id, "eval_id": e.id, "image_size": 64,
+          "predictions": f"cells/{cell.id}/eval/{e.test}.npz"}
+
+
+# The issue's crash: a fine-tune group evaluated by pairs only, its source evaluated on the
+# fine-tuning subset (report.finetune_curves raised KeyError).
+_PAIRS_ONLY = {
+    "name": "h", "data": {"data_dir": "d", "simulate": {"subsets": "all", "train": 2, "test": 1}},
+    "models": {"preset": "tiny", "variants": ["maxvit"]},
+    "experiments": {
+        "train": [{"name": "scratch", "subsets": ["ball_single"]},
+                  {"name": "tune", "from": "scratch", "subsets": {"ball_single": "ball_double"},
+                   "sizes": {"default": [4]}}],
+        "eval": [{"train": "scratch", "pairs": [["ball_single", "ball_double"]]},
+                 {"train": "tune", "pairs": [["ball_double", "ball_single"]]}]},
+    "reports": ["fig5"],
+}
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@example(raw=_PAIRS_ONLY, keep=[True])
+@given(raw=_raw_specs(), keep=st.lists(st.booleans(), min_size=1, max_size=32))
+def test_any_valid_spec_and_any_part_of_its_results_render(raw, keep, tmp_path_factory):
+  """`keep` picks the finished evaluations: eval i when keep[i % len(keep)]."""
+  from vot_jax import sweep
+
+  try:
+    s = spec_lib.parse_spec(raw)
+  except spec_lib.SpecError:
+    assume(False)
+  p = spec_lib.plan(s)
+  records = [_record_of(p, e, 37.0 * (i + 1)) for i, e in enumerate(p.evals)
+             if keep[i % len(keep)]]
+  workdir = tmp_path_factory.mktemp("report")
+  layout = sweep.Layout(workdir, workdir / "raw", workdir / "tfds")
+  text = sweep.write_report(s, layout, records).read_text()
+  assert text.startswith(f"# Sweep `{s.name}`") and f"{len(records)} evaluations" in text
+  for name, title in (("table1", "### Table I:"), ("table2", "### Table II:"),
+                      ("fig5", "### Fig. 5:")):
+    assert (title in text) == (name in s.reports)

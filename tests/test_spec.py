@@ -118,6 +118,25 @@ def test_fine_tune_group_checks(tmp_path):
     spec.parse_spec(raw)
 
 
+@pytest.mark.parametrize("tune, message", [
+    # A chain (fine-tune of a fine-tune) made plan() raise KeyError.
+    ({"from": "tune", "subsets": {"ball_single": "ball_quintuple"}},
+     r"train\[2\]\.from: 'tune' is a fine-tuning group; fine-tune from an earlier group "
+     r"trained from scratch: scratch"),
+    # Two sources onto one target, or a size twice: cells that share an id.
+    ({"subsets": {"ball_single": "ball_triple", "ball_double": "ball_triple"}},
+     r"train\[2\]\.subsets: ball_single and ball_double both fine-tune on ball_triple"),
+    ({"sizes": {"default": [4, 4]}}, r"train\[2\]\.sizes\.maxvit: \[4, 4\] names a size twice"),
+])
+def test_fine_tune_groups_whose_cells_plan_cannot_name_are_refused(tune, message):
+  raw = _minimal()
+  group = {"name": "tune", "from": "scratch", "subsets": {"ball_single": "ball_double"},
+           "sizes": {"default": [4]}}
+  raw["experiments"]["train"] += [group, {**group, "name": "tune2", **tune}]
+  with pytest.raises(spec.SpecError, match=message):
+    spec.parse_spec(raw)
+
+
 def test_load_spec_names_the_file(tmp_path):
   path = tmp_path / "bad.yaml"
   path.write_text(yaml.safe_dump(_minimal(models={"variants": []})))

@@ -172,7 +172,8 @@ def finetune_curves(records: Sequence[Mapping]) -> dict[str, dict[str, list[tupl
   for r in records:
     key = (r["variant"], r["train_subset"], r["test"])
     if r.get("finetune_size") is None and key in sources:
-      curves[r["variant"]][r["test"]][0] = r["pe"]
+      # setdefault: the fine-tuned cells themselves may be unevaluated on it (yet).
+      curves.setdefault(r["variant"], {}).setdefault(r["test"], {})[0] = r["pe"]
   return {v: {s: sorted(points.items()) for s, points in subsets.items()}
           for v, subsets in curves.items()}
 

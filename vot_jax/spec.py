@@ -323,15 +323,23 @@ def _train_groups(raw: Any, training: Mapping[str, Any],
       groups[name] = TrainGroup(name, _subsets(item["subsets"], f"{where}.subsets"), epochs)
       continue
     source = item["from"]
-    if source not in groups:
-      raise SpecError(f"{where}.from: {source!r} is not an earlier train group; "
-                      f"allowed: {', '.join(groups) or '(none yet)'}")
+    # A fine-tune starts from a cell trained from scratch (plan keys sources by subset).
+    scratch = [g for g in groups if groups[g].source is None]
+    if source not in scratch:
+      what = "a fine-tuning group" if source in groups else "not an earlier train group"
+      raise SpecError(f"{where}.from: {source!r} is {what}; fine-tune from an earlier group "
+                      f"trained from scratch: {', '.join(scratch)}")
     targets = _require(item["subsets"], f"{where}.subsets")
     for src, dst in targets.items():
       if src not in groups[source].subsets:
         raise SpecError(f"{where}.subsets.{src}: group {source!r} does not train on it; "
                         f"allowed: {', '.join(groups[source].subsets)}")
       _choice(dst, f"{where}.subsets.{src}", SUBSET_NAMES)
+      # Cell ids name the target and the size, not the source.
+      twice = [s for s, d in targets.items() if d == dst]
+      if len(twice) > 1:
+        raise SpecError(f"{where}.subsets: {twice[0]} and {twice[1]} both fine-tune on {dst}; "
+                        "put them in separate groups")
     sizes_raw = _require(item.get("sizes"), f"{where}.sizes")
     sizes = {}
     for variant in variants:
@@ -340,6 +348,8 @@ def _train_groups(raw: Any, training: Mapping[str, Any],
         raise SpecError(f"{where}.sizes.{variant}: expected a list of set sizes "
                         "(or give sizes.default)")
       sizes[variant] = tuple(_int(v, f"{where}.sizes.{variant}", 1) for v in values)
+      if len(set(sizes[variant])) != len(values):
+        raise SpecError(f"{where}.sizes.{variant}: {values} names a size twice")
     for key in sizes_raw:
       if key != "default":
         _choice(key, f"{where}.sizes", (*variants, "default"))

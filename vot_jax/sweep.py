@@ -222,10 +222,13 @@ def write_report(spec: Spec, layout: Layout, records: list[dict]) -> Path:
 def _prediction_plots(records: list[dict], layout: Layout, plots_dir: Path,
                       per_plot: int = 4, max_plots: int = 3) -> list[Path]:
   """Fig. 4-style panels for the first test videos of a few self-evaluations."""
+  # A record whose arrays are gone (a cell deleted by hand) has no panel; the tables
+  # still show its PE.
   chosen = [r for r in records if r["test"] == r["train_subset"]
-            and r.get("finetune_size") is None][:max_plots]
+            and r.get("finetune_size") is None
+            and RunDir(layout.cell_dir(r["train_cell"])).eval_file(r["test"], ".npz").is_file()]
   paths = []
-  for r in chosen:
+  for r in chosen[:max_plots]:
     saved = RunDir(layout.cell_dir(r["train_cell"])).load_eval_arrays(r["test"])
     # Evaluation runs in record order, so row i of the npz is record i of the split.
     source = data.open_split(r["test"], "test", image_size=r["image_size"],
