@@ -46,3 +46,28 @@ def test_commands_forward_to_their_module(command, option):
   result = _run("tfds_cloudgripper", command, "--help")
   assert result.returncode == 0, result.stderr
   assert option in result.stdout
+
+
+def test_entry_points_filter_tfds_notices_and_nothing_else():
+  import logging
+
+  from tfds_cloudgripper import cli
+
+  seen = []
+
+  class Keep(logging.Handler):
+    def emit(self, record):
+      seen.append(record.getMessage())
+
+  logger, handler = logging.getLogger("absl"), Keep()
+  logger.addHandler(handler)
+  try:
+    cli.quiet_tfds_notices()
+    cli.quiet_tfds_notices()  # a second entry point in the same process: still one filter
+    assert logger.filters.count(cli._QUIET_TFDS) == 1
+    logger.warning("Using custom data configuration cloudgripper_push/ball_single_64")
+    logger.warning("skipping video_3.mp4: 49 frames")
+  finally:
+    logger.removeHandler(handler)
+    logger.removeFilter(cli._QUIET_TFDS)
+  assert seen == ["skipping video_3.mp4: 49 frames"]
