@@ -66,6 +66,12 @@ def test_sweep_fields_are_checked_by_the_same_rule():
   assert config.check("precision", "fp16").startswith("'fp16' is not allowed")
   assert config.check("lr", None) is None and config.check("epochs", None) is not None
   assert config.default("data_dir") == config.default_data_dir()
+  # The resident split: a flag and a spec key, streaming by default, not in the identity.
+  assert "cache" in config.SWEEP_FIELDS and config.default("cache") == "none"
+  assert config.check("cache", "device") is None and config.check("cache", "gpu") is not None
+  args = _parser().parse_args(["--workdir", "w", "--model", "swin", "--subset", "ball_single",
+                               "--cache", "device"])
+  assert TrainConfig(**vars(args)).identity() == TrainConfig(workdir="w", variant="swin").identity()
 
 
 def test_other_commands_take_single_fields_as_flags():

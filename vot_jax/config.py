@@ -28,6 +28,9 @@ VARIANTS = tuple(DEFAULT_LR)
 PRESETS = ("paper", "tiny")
 PRECISIONS = ("float32", "bfloat16")
 SCHEDULES = ("constant", "cosine")
+# Where training examples come from each step: "none" streams (decodes every epoch), "host"
+# and "device" decode the training split once and keep it in that memory (vot_jax.cache).
+CACHES = ("none", "host", "device")
 GRID = GRID_HW  # (rows, columns) of the label and of the model's output
 
 
@@ -90,6 +93,11 @@ class TrainConfig:
                              operational=True)
   workers: int = _setting(0, "input worker processes (0: in-process)", minimum=0,
                           operational=True, sweep=True)
+  # Operational: the cached runs read the same batches in the same order (tested bit-equal).
+  cache: str = _setting("none", "none: stream and decode the training split every epoch; "
+                        "device: decode it once into device memory, sharded over the devices "
+                        "(no host work per step); host: decode it once into this process's "
+                        "memory", choices=CACHES, operational=True, sweep=True)
   log_every: int = _setting(10, "steps between metric lines", minimum=1, operational=True)
   eval_batch_size: int | None = _setting(None, "global eval batch (default: the training batch "
                                          "rounded up to the device count)", minimum=1,

@@ -62,9 +62,9 @@ class EvalSource(grain.sources.RandomAccessDataSource):
     index = int(self._rows[row])
     if index >= 0:
       ex = self._source[index]
-      return dict(_model_fields(ex), mask=np.float32(1), id=np.bytes_(_as_bytes(ex["id"])))
+      return dict(model_fields(ex), mask=np.float32(1), id=np.bytes_(_as_bytes(ex["id"])))
     if self._pad is None:
-      self._pad = {k: np.zeros_like(v) for k, v in _model_fields(self._source[0]).items()}
+      self._pad = {k: np.zeros_like(v) for k, v in model_fields(self._source[0]).items()}
     return dict(self._pad, mask=np.float32(0), id=np.bytes_(b""))
 
   def __repr__(self) -> str:
@@ -75,7 +75,8 @@ def _as_bytes(x: Any) -> bytes:
   return x if isinstance(x, bytes) else str(x).encode()
 
 
-def _model_fields(example: dict[str, Any]) -> dict[str, np.ndarray]:
+def model_fields(example: dict[str, Any]) -> dict[str, np.ndarray]:
+  """The model's inputs of a decoded example: uint8 video, float32 label."""
   return {"video": np.asarray(example["video"], np.uint8),
           "label": np.asarray(example["label"], np.float32)}
 
@@ -90,6 +91,13 @@ def epoch_order(num_examples: int, seed: int) -> grain.MapDataset:
   if not 0 <= seed < 2**32:
     raise ValueError(f"seed must be in [0, 2**32), got {seed}")
   return grain.MapDataset.range(num_examples).shuffle(seed=seed).repeat()
+
+
+def epoch_permutation(num_examples: int, seed: int, epoch: int) -> np.ndarray:
+  """The example indices of `epoch` in the order `epoch_order` reads them (int64)."""
+  order = epoch_order(num_examples, seed)
+  start = epoch * num_examples
+  return np.fromiter((order[start + i] for i in range(num_examples)), np.int64, num_examples)
 
 
 def process_slice(indices: np.ndarray, global_batch: int, process_index: int,
@@ -133,7 +141,7 @@ class TrainSource(grain.sources.RandomAccessDataSource):
     return int(self._order[epoch * self._n + b * self._batch + self._offset + j])
 
   def __getitem__(self, row: int) -> dict[str, np.ndarray]:
-    return _model_fields(self._source[self.record_index(row)])
+    return model_fields(self._source[self.record_index(row)])
 
   def __repr__(self) -> str:
     return (f"TrainSource({self._source!r}, n={self._n}, batch={self._batch}, "

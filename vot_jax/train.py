@@ -6,7 +6,9 @@
 The step is one `jax.jit` over a mesh of every device (axis "data"): the batch
 split, the state replicated and donated. Checkpoints hold the state and the
 input position; rerunning the same command resumes where the last one stopped
-and ends with the same parameters as an uninterrupted run. The settings are
+and ends with the same parameters as an uninterrupted run. Batches are streamed
+(`data`), or taken from the training split kept in device or host memory
+(`--cache device|host`, `cache`): the same batches, so the same parameters. The settings are
 `config.TrainConfig`, the workdir's files `rundir.RunDir`, checkpoints
 `checkpoint`, metric files `metrics`, the flags `train_cli`.
 """
@@ -17,7 +19,7 @@ import dataclasses
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import flax
@@ -26,7 +28,7 @@ import jax.numpy as jnp
 import optax
 
 from tfds_cloudgripper.progress import Progress
-from vot_jax import checkpoint, data, evaluate, metrics, parallel
+from vot_jax import cache, checkpoint, data, evaluate, metrics, parallel
 from vot_jax.config import TrainConfig
 from vot_jax.programs import ProgramCache, model_key
 from vot_jax.rundir import RunDir
@@ -310,18 +312,69 @@ class _Log:
           "then rerun with --overwrite or another --workdir")
 
 
+def _cached_split(s: _Setup, step_fn: Callable, programs: ProgramCache,
+                  key: tuple) -> tuple[Callable, cache.DeviceCache | cache.HostCache | None]:
+  """(the step to run, the resident training split or None when streaming).
+
+  For --cache device the step is compiled first, so that the check that the split fits
+  beside it (`cache.check_fits`) runs before anything is decoded; that compiled step is
+  then the one that runs (the same program the jitted step would compile)."""
+  c = s.config
+  if c.cache == "none":
+    return step_fn, None
+  shapes = cache.example_shapes(s.train_source)
+  if c.cache == "host":
+    cache.check_fits(cache_bytes=s.num_train * cache.row_bytes(shapes), step_bytes=0,
+                     free_bytes=cache.free_host_bytes(), where="host", devices=s.mesh.size)
+    return step_fn, cache.HostCache(s.train_source, s.num_train, workers=c.workers,
+                                    progress=c.progress and jax.process_index() == 0)
+  sharding = parallel.batch_sharding(s.mesh)
+  batch = {k: jax.ShapeDtypeStruct((c.batch_size, *shape), dtype, sharding=sharding)
+           for k, (shape, dtype) in shapes.items()}
+  compiled = programs.get(
+      ("compiled", key, tuple((k, v.shape) for k, v in batch.items())),
+      lambda: step_fn.lower(abstract_state(s.model, s.optimizer, s.mesh), batch).compile())
+  rows = cache.rows_per_device(s.num_train, s.mesh.size)
+  cache.check_fits(cache_bytes=rows * cache.row_bytes(shapes), step_bytes=cache.step_bytes(compiled),
+                   free_bytes=cache.free_device_bytes(s.mesh), where="device",
+                   devices=s.mesh.size)
+  return compiled, cache.DeviceCache(s.train_source, s.num_train, s.mesh, workers=c.workers,
+                                     progress=c.progress and jax.process_index() == 0)
+
+
+def _global_batches(s: _Setup, start: int,
+                    resident: cache.DeviceCache | cache.HostCache | None) -> Iterator[dict]:
+  """The global batches of steps `start + 1 ..`: streamed, or from the resident split
+  (the same batches, in the same order)."""
+  c = s.config
+  position = s.data_state(start)
+  if isinstance(resident, cache.DeviceCache):
+    yield from resident.batches(global_batch=c.batch_size, epochs=c.epochs, seed=c.seed,
+                                start=position)
+    return
+  if isinstance(resident, cache.HostCache):
+    yield from resident.batches(global_batch=c.batch_size, epochs=c.epochs, seed=c.seed,
+                                start=position, mesh=s.mesh)
+    return
+  batches = data.train_batches(
+      s.train_source, global_batch=c.batch_size, epochs=c.epochs, seed=c.seed,
+      start=position, max_examples=c.max_train_examples, workers=c.workers,
+      process_index=jax.process_index(), process_count=jax.process_count())
+  try:
+    for batch in batches:
+      yield parallel.to_global(batch, s.mesh)
+  finally:
+    batches.close()
+
+
 def _loop(s: _Setup, state: TrainState, start: int, step_fn: Callable, mgr: Any,
-          log: _Log) -> TrainState:
+          log: _Log, batches: Iterator[dict]) -> TrainState:
   """Steps `start + 1 .. total_steps`: log every `log_every` steps, checkpoint every
   `checkpoint_every` and at each epoch end, never a state after a non-finite loss."""
   c = s.config
-  batches = data.train_batches(
-      s.train_source, global_batch=c.batch_size, epochs=c.epochs, seed=c.seed,
-      start=s.data_state(start), max_examples=c.max_train_examples, workers=c.workers,
-      process_index=jax.process_index(), process_count=jax.process_count())
   try:
     for step in range(start + 1, s.total_steps + 1):
-      state, values = step_fn(state, parallel.to_global(next(batches), s.mesh))
+      state, values = step_fn(state, next(batches))
       log.add(step, values)
       end_of_epoch = step % s.steps_per_epoch == 0
       if step % c.log_every == 0 or end_of_epoch:
@@ -349,17 +402,20 @@ def train(config: TrainConfig, programs: ProgramCache | None = None) -> dict[str
       done = s.run.read_result()
       if done is not None and done.get("steps") == s.total_steps:
         return done
+    key = ("step", model_key(s.model), _optimizer_key(config, s.schedule, s.total_steps), s.mesh)
+    step_fn = programs.get(key, lambda: jit_train_step(
+        make_train_step(s.model, s.optimizer), abstract_state(s.model, s.optimizer, s.mesh),
+        s.mesh))
+    # Before the state exists, so the memory check sees the devices' free memory as is.
+    step_fn, resident = _cached_split(s, step_fn, programs, key)
     state, start = _start_state(s, mgr, programs)
-    step_fn = programs.get(
-        ("step", model_key(s.model), _optimizer_key(config, s.schedule, s.total_steps), s.mesh),
-        lambda: jit_train_step(make_train_step(s.model, s.optimizer),
-                               abstract_state(s.model, s.optimizer, s.mesh), s.mesh))
     writer = metrics.MetricWriter(s.run.metrics_file, s.run.tensorboard_dir,
                                   resume_step=start, enabled=primary)
     try:
       with Progress(s.total_steps * config.batch_size, initial=start * config.batch_size,
                     desc="train", unit="video", enabled=config.progress and primary) as bar:
-        state = _loop(s, state, start, step_fn, mgr, _Log(s, writer, bar, start))
+        state = _loop(s, state, start, step_fn, mgr, _Log(s, writer, bar, start),
+                      _global_batches(s, start, resident))
       mgr.wait_until_finished()
       return _finish(s, state, writer, programs)
     finally:
