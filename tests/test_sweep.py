@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -107,7 +108,7 @@ def _eval_files(workdir: Path) -> dict[str, str]:
   return {str(p.relative_to(workdir)): p.read_text() for p in (workdir / "evals").rglob("*.json")}
 
 
-def test_sweep_end_to_end_then_rerun_skips_everything(shared):
+def test_sweep_end_to_end_then_moved_and_rerun_skips_everything(shared):
   spec_path = _write_spec(shared["base"] / "e2e")
   workdir = shared["base"] / "e2e" / "run"
   first = _sweep(shared, spec_path, workdir)
@@ -131,11 +132,14 @@ def test_sweep_end_to_end_then_rerun_skips_everything(shared):
     assert (workdir / "plots" / plot).stat().st_size > 1000, plot
 
   before = _eval_files(workdir)
-  metrics = {p: p.read_text() for p in (workdir / "cells").rglob("metrics.jsonl")}
-  second = _sweep(shared, spec_path, workdir)
+  metrics = {p.relative_to(workdir): p.read_text() for p in (workdir / "cells").rglob("metrics.jsonl")}
+  # Moved as a whole (run dirs and records store relative paths), it finds every cell done.
+  moved = Path(shutil.move(workdir, workdir.parent / "moved"))
+  second = _sweep(shared, spec_path, moved)
   assert second.returncode == 0, second.stderr[-3000:]
-  assert _eval_files(workdir) == before  # nothing evaluated again
-  assert {p: p.read_text() for p in metrics} == metrics  # nothing trained again
+  assert _eval_files(moved) == before  # nothing evaluated again
+  assert {p: (moved / p).read_text() for p in metrics} == metrics  # nothing trained again
+  assert (moved / "plots" / "predictions_maxvit_ball_single.png").stat().st_size > 1000
 
 
 def test_kill_9_mid_sweep_loses_nothing_finished(shared):
