@@ -58,12 +58,28 @@ def test_every_test_video_counts_once_whatever_the_batch(trained):
   model, variables, config = evaluate.load_trained(trained["workdir"], mesh)
   assert config["variant"] == "swin" and model.image_size == 64
   source = data.open_split("ball_single", "test", image_size=64, data_dir=str(trained["data"]))
-  whole = evaluate.evaluate(model, variables, source, 8, mesh)  # 5 videos + 3 padding
-  single = evaluate.evaluate(model, variables, source, 1, mesh)
+  mean = np.zeros((12, 16), np.float32)
+  whole = evaluate.evaluate(model, variables, source, 8, mesh, train_mean=mean)  # 5 + 3 padding
+  single = evaluate.evaluate(model, variables, source, 1, mesh, train_mean=mean)
   assert whole["num_videos"] == single["num_videos"] == 5
   np.testing.assert_allclose(whole["error"], single["error"], rtol=1e-4)
   np.testing.assert_allclose(whole["pe"], np.mean(single["error"]), rtol=1e-5)
   assert list(whole["id"]) == [source[i]["id"].decode() for i in range(5)]
+
+
+def test_every_evaluation_scores_the_constants_beside_the_model(trained):
+  run = trained["workdir"]
+  train = data.open_split("ball_single", "train", image_size=64, data_dir=str(trained["data"]))
+  test = data.open_split("ball_single", "test", image_size=64, data_dir=str(trained["data"]))
+  mean = np.mean([train[i]["label"] for i in range(len(train))], axis=0)
+  labels = np.stack([test[i]["label"] for i in range(len(test))]).astype(np.float64)
+  pe_of = lambda grid: float(np.mean((255 * labels - 255 * grid) ** 2))  # noqa: E731
+  np.testing.assert_allclose(np.load(run / "train_label_mean.npy"), mean, rtol=1e-6)
+  for record in (trained["result"], json.loads((run / "eval" / "ball_single.json").read_text())):
+    assert record["pe_zeros"] == pytest.approx(pe_of(0.0), rel=1e-5)
+    assert record["pe_train_mean"] == pytest.approx(pe_of(mean), rel=1e-5)
+    assert record["skill"] == pytest.approx(1 - record["pe"] / record["pe_train_mean"])
+  assert pe_of(mean) < pe_of(0.0)  # the mean grid is the stronger constant
 
 
 def test_evaluate_another_subset_builds_its_data(trained, capsys, tmp_path):

@@ -251,3 +251,17 @@ def open_split(subset: str, split: str, *, image_size: int, data_dir: str,
   prepare(subset, image_size=image_size, data_dir=data_dir, manual_dir=manual_dir)
   decoders = None if decode_bottom_video else {"bottom_video": _KeepEncoded()}
   return _builder(subset, image_size, data_dir).as_data_source(split, decoders=decoders)
+
+
+def label_mean(subset: str, *, image_size: int, data_dir: str, manual_dir: str | None = None,
+               max_examples: int | None = None) -> np.ndarray:
+  """(12, 16) float32: the mean label grid of the training examples a run uses (the
+  first `max_examples` in record order), read without decoding any video."""
+  prepare(subset, image_size=image_size, data_dir=data_dir, manual_dir=manual_dir)
+  labels_only = {"video": _KeepEncoded(), "bottom_video": _KeepEncoded()}
+  source = _builder(subset, image_size, data_dir).as_data_source("train", decoders=labels_only)
+  n = num_train_examples(source, max_examples)
+  total = np.zeros_like(np.asarray(source[0]["label"], np.float64))
+  for i in range(n):
+    total += np.asarray(source[i]["label"], np.float64)
+  return (total / n).astype(np.float32)

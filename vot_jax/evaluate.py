@@ -6,6 +6,11 @@ PE (the reference's loss, on the 255 scale) = mean over test videos of the mean
 over the 12 x 16 cells of (255 R - 255 P)^2. Every test video counts once: the
 last batch is padded and the padding masked out. The training loss is the same
 function (`prediction_error`) without a mask.
+
+A PE means something only beside constants scored the same way on the same
+videos, so every evaluation also reports `pe_zeros` (the empty grid),
+`pe_train_mean` (the mean label grid of the model's own training split: for a
+fine-tuned model, its fine-tuning examples) and `skill = 1 - pe / pe_train_mean`.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import numpy as np
 
 from tfds_cloudgripper.cli import quiet_tfds_notices
 from tfds_cloudgripper.progress import Progress
-from vot_jax import checkpoint, data, parallel
+from vot_jax import checkpoint, data, parallel, scores
 from vot_jax import config as config_lib
 from vot_jax.programs import ProgramCache, model_key
 from vot_jax.rundir import RunDir
@@ -43,6 +48,14 @@ def prediction_error(pred: jax.Array, label: jax.Array,
     return jnp.mean(err)
   mask = mask.astype(jnp.float32)
   return jnp.sum(err * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def baselines(pe: float, label: np.ndarray, train_mean: np.ndarray) -> dict[str, float]:
+  """PEs of the two constants on the videos whose `label`s gave `pe`, and the skill."""
+  label = jnp.asarray(label)
+  pe_zeros = float(prediction_error(jnp.zeros_like(label), label))
+  pe_mean = float(prediction_error(jnp.broadcast_to(jnp.asarray(train_mean), label.shape), label))
+  return {"pe_zeros": pe_zeros, "pe_train_mean": pe_mean, "skill": scores.skill(pe, pe_mean)}
 
 
 def make_predict_fn(model: Any, mesh: jax.sharding.Mesh):
@@ -78,12 +91,15 @@ def _global_ids(ids: np.ndarray, local_batch: int) -> np.ndarray:
 
 
 def evaluate(model: Any, variables: Any, source: Any, batch_size: int,
-             mesh: jax.sharding.Mesh, workers: int = 0, progress: bool = False,
-             programs: ProgramCache | None = None) -> dict[str, Any]:
-  """PE of `model` over every example of `source` (a tfds data source or like).
+             mesh: jax.sharding.Mesh, *, train_mean: np.ndarray, workers: int = 0,
+             progress: bool = False, programs: ProgramCache | None = None) -> dict[str, Any]:
+  """PE of `model` over every example of `source` (a tfds data source or like), beside
+  the constants' PEs (`train_mean`: the (12, 16) mean label grid of the model's training
+  examples).
 
-  Returns {"pe", "num_videos", "pred" (N,12,16), "label", "id" (N,), "error" (N,)}.
-  Reusable: load a model once, call this for several test splits.
+  Returns {"pe", "pe_zeros", "pe_train_mean", "skill", "num_videos", "pred" (N,12,16),
+  "label", "id" (N,), "error" (N,)}. Reusable: load a model once, call this for several
+  test splits.
   """
   parallel.local_batch_size(batch_size, mesh)
   programs = ProgramCache() if programs is None else programs
@@ -110,15 +126,19 @@ def evaluate(model: Any, variables: Any, source: Any, batch_size: int,
   id_arr = _global_ids(np.concatenate(ids), batch_size // jax.process_count())
   pe = float(prediction_error(jnp.asarray(pred), jnp.asarray(label), jnp.asarray(mask)))
   error = np.asarray(per_video_error(jnp.asarray(pred), jnp.asarray(label)))
-  return {"pe": pe, "num_videos": int(mask.sum()), "pred": pred[mask], "label": label[mask],
-          "id": id_arr[mask], "error": error[mask]}
+  return {"pe": pe, **baselines(pe, label[mask], train_mean), "num_videos": int(mask.sum()),
+          "pred": pred[mask], "label": label[mask], "id": id_arr[mask], "error": error[mask]}
+
+
+SUMMARY_KEYS = ("pe", "pe_zeros", "pe_train_mean", "skill", "num_videos")
 
 
 def save_evaluation(result: dict[str, Any], run: RunDir, subset: str,
                     **extra: Any) -> dict[str, Any]:
-  """Writes the run's eval/`subset`.json (pe, counts, `extra`) and .npz (pred, label, id,
-  error) from process 0; returns the json's content."""
-  summary = {"pe": result["pe"], "num_videos": result["num_videos"], "subset": subset, **extra}
+  """Writes the run's eval/`subset`.json (pe and baselines, counts, `extra`) and .npz
+  (pred, label, id, error) from process 0; returns the json's content."""
+  summary = {k: result[k] for k in SUMMARY_KEYS}
+  summary.update(subset=subset, **extra)
   if jax.process_index() == 0:
     run.write_eval(subset, summary, {"pred": result["pred"], "label": result["label"],
                                      "id": np.asarray(result["id"], dtype=str),
@@ -150,6 +170,20 @@ def load_trained(workdir: str | os.PathLike,
   return model, checkpoint.restore_variables(run.variables_dir, target), config
 
 
+def train_label_mean(run: RunDir, config: dict[str, Any], image_size: int,
+                     manual_dir: str | None = None) -> np.ndarray:
+  """The run's training mean label grid: saved by training, else (e.g. imported weights)
+  computed from its config's subset and training-example count, then saved."""
+  grid = run.read_label_mean()
+  if grid is None:
+    grid = data.label_mean(config["subset"], image_size=image_size,
+                           data_dir=config["data_dir"], manual_dir=manual_dir,
+                           max_examples=config.get("max_train_examples"))
+    if jax.process_index() == 0:
+      run.write_label_mean(grid)
+  return grid
+
+
 def open_test_split(subset: str, image_size: int, data_dir: str,
                     manual_dir: str | None) -> Any:
   return data.open_split(subset, "test", image_size=image_size, data_dir=data_dir,
@@ -164,8 +198,12 @@ def evaluate_workdir(workdir: str, subset: str, *, data_dir: str, manual_dir: st
   model, variables, config = load_trained(workdir, mesh)
   batch = batch_size or eval_batch_size(config["batch_size"], mesh)
   source = open_test_split(subset, model.image_size, data_dir, manual_dir)
-  result = evaluate(model, variables, source, batch, mesh, workers=workers, progress=progress)
-  return save_evaluation(result, RunDir(workdir), subset, trained_on=config["subset"],
+  run = RunDir(workdir)
+  train_mean = train_label_mean(run, {**config, "data_dir": data_dir}, model.image_size,
+                                manual_dir)
+  result = evaluate(model, variables, source, batch, mesh, train_mean=train_mean,
+                    workers=workers, progress=progress)
+  return save_evaluation(result, run, subset, trained_on=config["subset"],
                          variant=config["variant"], preset=config["preset"])
 
 

@@ -5,7 +5,8 @@
     tensorboard/     event files
     checkpoints/     orbax checkpoints of the state and the input position
     variables/       the final model variables (orbax)
-    result.json      the finished run: steps, test PE, fingerprints
+    train_label_mean.npy  (12, 16) mean label grid of the training examples used
+    result.json      the finished run: steps, test PE and baselines, fingerprints
     eval/<subset>.json, eval/<subset>.npz   evaluations (summary; pred, label, id, error)
 
 This module is the only one that knows these names and opens these files
@@ -67,6 +68,10 @@ class RunDir:
   @property
   def variables_dir(self) -> Path:
     return self.path / "variables"
+
+  @property
+  def label_mean_file(self) -> Path:
+    return self.path / "train_label_mean.npy"
 
   def eval_file(self, subset: str, suffix: str = ".json") -> Path:
     return self.path / "eval" / f"{subset}{suffix}"
@@ -133,6 +138,20 @@ class RunDir:
       if config.get(key) is not None:
         config[key] = os.path.normpath(self.path / config[key])
     return {**config, "workdir": str(self.path)}
+
+  # the training split's mean label: the constant every PE is compared with --
+
+  def write_label_mean(self, grid: np.ndarray) -> None:
+    self.path.mkdir(parents=True, exist_ok=True)
+    tmp = self.label_mean_file.with_name(f".{self.label_mean_file.stem}.{os.getpid()}.tmp.npy")
+    np.save(tmp, np.asarray(grid, np.float32))
+    os.replace(tmp, self.label_mean_file)
+
+  def read_label_mean(self) -> np.ndarray | None:
+    try:
+      return np.load(self.label_mean_file, allow_pickle=False)
+    except FileNotFoundError:
+      return None
 
   # results ----------------------------------------------------------------
 

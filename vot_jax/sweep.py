@@ -313,7 +313,9 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
       source = data.open_split(e.test, "test", image_size=model.image_size,
                                data_dir=str(layout.data_dir))
       batch = evaluate.eval_batch_size(spec.training["batch_size"], mesh)
-      ev = evaluate.evaluate(model, variables, source, batch, mesh,
+      train_mean = evaluate.train_label_mean(
+          run, {**run.read_config(), "data_dir": str(layout.data_dir)}, model.image_size)
+      ev = evaluate.evaluate(model, variables, source, batch, mesh, train_mean=train_mean,
                              workers=spec.training["workers"], programs=programs)
       saved = evaluate.save_evaluation(ev, run, e.test, trained_on=cell.subset,
                                        variant=cell.variant, preset=spec.preset)
@@ -321,7 +323,9 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
         "variant": cell.variant, "preset": spec.preset, "train": cell.train_label,
         "train_subset": cell.subset, "train_group": cell.group,
         "finetune_size": cell.max_train_examples, "source_subset": cell.source_subset,
-        "test": e.test, "pe": saved["pe"], "num_test_videos": saved["num_videos"],
+        "test": e.test, "pe": saved["pe"], "pe_zeros": saved["pe_zeros"],
+        "pe_train_mean": saved["pe_train_mean"], "skill": saved["skill"],
+        "num_test_videos": saved["num_videos"],
         "train_cell": cell.id, "eval_id": e.id,
         # Relative to the sweep's workdir, so the whole tree can be moved.
         "checkpoint": str(run.variables_dir.relative_to(layout.workdir)),

@@ -429,11 +429,15 @@ def _finish(s: _Setup, state: TrainState, writer: metrics.MetricWriter,
   variables = state.variables()
   checkpoint.save_variables(s.run.variables_dir, variables)
   eval_batch = c.eval_batch_size or evaluate.eval_batch_size(c.batch_size, s.mesh)
+  train_mean = evaluate.train_label_mean(s.run, dataclasses.asdict(c), s.model.image_size,
+                                         c.manual_dir)
   ev = evaluate.evaluate(s.model, variables, s.test_source, eval_batch, s.mesh,
-                         workers=c.workers, progress=c.progress, programs=programs)
+                         train_mean=train_mean, workers=c.workers, progress=c.progress,
+                         programs=programs)
   evaluate.save_evaluation(ev, s.run, c.subset, trained_on=c.subset, variant=c.variant,
                            preset=c.preset)
-  result = {"pe": ev["pe"], "num_test_videos": ev["num_videos"], "subset": c.subset,
+  result = {**{k: ev[k] for k in ("pe", "pe_zeros", "pe_train_mean", "skill")},
+            "num_test_videos": ev["num_videos"], "subset": c.subset,
             "variant": c.variant, "preset": c.preset,
             "steps": int(parallel.to_host(state.step)), "epochs": c.epochs,
             "num_train_examples": s.num_train, "devices": jax.device_count(),
