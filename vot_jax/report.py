@@ -15,6 +15,7 @@ import numpy as np
 from matplotlib.figure import Figure  # the object API: no pyplot state, no window
 from matplotlib.patches import Rectangle
 
+from vot_jax.config import GRID
 from vot_jax.scores import generalisation_gap
 
 VARIANT_TITLES = {"maxvit": "VOT-MaxViT", "maxvit2": "VOT-MaxViT-2",
@@ -263,7 +264,7 @@ def plot_predictions(examples: Sequence[Mapping[str, np.ndarray]], path: Path,
     ax.imshow(np.clip(example["pred"], 0, 1), cmap="magma", alpha=0.45, extent=extent,
               vmin=0, vmax=1)
     rows, cols = np.nonzero(np.asarray(example["label"]) > 0.5)
-    cell_h, cell_w = height / 12, width / 16
+    cell_h, cell_w = height / GRID[0], width / GRID[1]
     for r, c in zip(rows, cols, strict=True):
       ax.add_patch(Rectangle((c * cell_w, r * cell_h), cell_w, cell_h, fill=False,
                                  edgecolor="lime", linewidth=1))
