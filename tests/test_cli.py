@@ -25,6 +25,24 @@ def test_help_lists_commands(package, command):
   assert f"\n  {command} " in result.stdout
 
 
+def test_importing_the_models_changes_no_warning_filter():
+  # The libraries underneath install filters of their own on import; count only ours.
+  code = ("import warnings, flax.linen, jax, numpy; before = list(warnings.filters); "
+          "import vot_jax.models; assert warnings.filters == before, warnings.filters[:3]")
+  result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)
+  assert result.returncode == 0, result.stderr
+
+
+def test_import_torch_command_runs_without_runpy_warnings():
+  # runpy warns when `-m` runs a module its package already imported; -W error makes that fail.
+  result = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-m",
+                           "vot_jax.import_torch_cli", "--help"], capture_output=True, text=True,
+                          timeout=300)
+  assert result.returncode == 0, result.stderr
+  assert "python -m vot_jax import-torch" in result.stdout
+
+
 @pytest.mark.parametrize("package", ["tfds_cloudgripper", "vot_jax"])
 def test_unknown_command_fails_with_usage(package):
   result = _run(package, "no-such-command")

@@ -12,10 +12,10 @@ import pytest
 from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import get_subset
 from vot_jax import evaluate
+from vot_jax.import_torch_cli import main
 from vot_jax.models import VARIANTS, create_model, export_torch, import_torch
 from vot_jax.models.import_torch import (
   IMPORT_VARIANTS,
-  main,
   random_variables,
   reference_shapes,
   reference_shift_masks,
