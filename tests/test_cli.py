@@ -89,3 +89,14 @@ def test_entry_points_filter_tfds_notices_and_nothing_else():
     logger.removeHandler(handler)
     logger.removeFilter(cli._QUIET_TFDS)
   assert seen == ["skipping video_3.mp4: 49 frames"]
+
+
+def test_models_summary_lists_every_parameter_and_the_total(capsys):
+  from vot_jax.models import abstract_variables, count_params, create_model
+  from vot_jax.models.__main__ import main
+
+  assert main(["--summary", "--variants", "swin", "--presets", "tiny", "--no-flops"]) == 0
+  out = capsys.readouterr().out
+  params = abstract_variables(create_model("swin", "tiny"))["params"]
+  assert f"Total: {count_params(params):,}" in out
+  assert "| transformer/layer1_mlp/fc2/kernel " in out and "(128, 32)" in out

@@ -1,9 +1,10 @@
-"""`python -m vot_jax.models --summary`: parameters per submodule and GFLOPs per video."""
+"""`python -m vot_jax.models --summary`: every parameter array and GFLOPs per video."""
 
 import argparse
 import sys
 from collections.abc import Sequence
-from typing import Any
+
+from clu import parameter_overview
 
 from vot_jax.models.vot import (
   PRESETS,
@@ -15,24 +16,13 @@ from vot_jax.models.vot import (
 )
 
 
-def _rows(tree: dict[str, Any], depth: int, prefix: str = "") -> list[tuple[str, int]]:
-  rows = []
-  for name, sub in tree.items():
-    path = f"{prefix}{name}"
-    rows.append((path, count_params(sub)))
-    if depth > 1 and isinstance(sub, dict) and any(isinstance(v, dict) for v in sub.values()):
-      rows.extend(_rows(sub, depth - 1, path + "/"))
-  return rows
-
-
-def summarize(variant: str, preset: str, frames: int, depth: int, flops: bool) -> str:
-  """A text table for one model: parameters per submodule (to `depth`), GFLOPs per video."""
+def summarize(variant: str, preset: str, frames: int, flops: bool) -> str:
+  """A text table for one model: each parameter's shape and size (clu's overview of the
+  abstract variables, so nothing is initialised), then GFLOPs per video."""
   model = create_model(variant, preset)
   variables = abstract_variables(model)
-  lines = [f"== {variant} / {preset}: image {model.image_size}x{model.image_size}, {frames} frames"]
-  for path, n in _rows(variables["params"], depth):
-    lines.append(f"  {path:<40s} {n:>12,d}")
-  lines.append(f"  {'total parameters':<40s} {count_params(variables):>12,d}")
+  lines = [f"== {variant} / {preset}: image {model.image_size}x{model.image_size}, {frames} frames",
+           parameter_overview.get_parameter_overview(variables["params"], include_stats=False)]
   if "batch_stats" in variables:
     lines.append(
       f"  {'batch_stats (not trained)':<40s} {count_params(variables['batch_stats']):>12,d}"
@@ -47,24 +37,23 @@ def summarize(variant: str, preset: str, frames: int, depth: int, flops: bool) -
 def main(argv: Sequence[str] | None = None) -> int:
   parser = argparse.ArgumentParser(
     prog="python -m vot_jax.models",
-    description="Describe the VOT models: parameters per submodule and XLA cost-analysis "
+    description="Describe the VOT models: every parameter array (clu's overview) and XLA cost-analysis "
     "GFLOPs per video (compiling the paper models takes about a minute each on CPU).",
   )
   parser.add_argument("--summary", action="store_true", help="print the summary (required)")
   parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
   parser.add_argument("--presets", nargs="+", choices=PRESETS, default=list(PRESETS))
   parser.add_argument("--frames", type=int, default=25, help="frames per video (default 25)")
-  parser.add_argument("--depth", type=int, default=2, help="submodule nesting to list")
   parser.add_argument("--no-flops", action="store_true", help="skip the (slow) FLOP counts")
   args = parser.parse_args(argv)
   if not args.summary:
     parser.print_help()
     return 2
-  if args.frames < 1 or args.depth < 1:
-    parser.error("--frames and --depth must be >= 1")
+  if args.frames < 1:
+    parser.error("--frames must be >= 1")
   for preset in args.presets:
     for variant in args.variants:
-      print(summarize(variant, preset, args.frames, args.depth, not args.no_flops), flush=True)
+      print(summarize(variant, preset, args.frames, not args.no_flops), flush=True)
   return 0
 
 
