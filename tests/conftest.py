@@ -19,9 +19,11 @@ from pathlib import Path
 
 import pytest
 
-# The tiny run every training test starts from: tiny Swin, 2 epochs of 4 steps.
+# The tiny run every training test starts from: tiny Swin, 2 epochs of 4 steps, a test PE
+# after each epoch (so a kill can land in an evaluation too).
 TINY_RUN = ("--model", "swin", "--preset", "tiny", "--subset", "ball_single", "--epochs", "2",
-            "--batch-size", "4", "--checkpoint-every", "2", "--log-every", "1", "--no-progress")
+            "--batch-size", "4", "--checkpoint-every", "2", "--log-every", "1", "--eval-every",
+            "1", "--no-progress")
 
 
 @dataclasses.dataclass(frozen=True)

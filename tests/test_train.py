@@ -79,6 +79,23 @@ def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(mini, tiny
     train.train(TrainConfig(**dict(vars(args), lr=1e-3)))
 
 
+def test_learning_curve_is_logged_every_eval_every_epochs_beside_its_baseline(tiny_run):
+  workdir, result = tiny_run
+  lines = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+  assert [r["step"] for r in lines if "loss" in r] == list(range(1, 9))  # log_every 1
+  curve = [r for r in lines if "test/pe" in r]
+  assert [r["step"] for r in curve] == [4, 8]  # after epoch 1, and the final evaluation
+  assert curve[-1]["test/pe"] == pytest.approx(result["pe"])
+  assert all(r["test/pe_train_mean"] == pytest.approx(result["pe_train_mean"]) for r in curve)
+  assert curve[0]["test/pe"] != curve[1]["test/pe"]  # evaluated at two different states
+  from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+  events = EventAccumulator(str(workdir / "tensorboard"))
+  events.Reload()
+  assert [e.step for e in events.Scalars("test/pe")] == [4, 8]
+  assert [e.step for e in events.Scalars("loss")] == list(range(1, 9))
+
+
 def test_init_from_starts_from_another_runs_final_variables(mini, tiny_run, tmp_path):
   from vot_jax import evaluate
   from vot_jax.models import create_model

@@ -99,6 +99,9 @@ class TrainConfig:
                         "(no host work per step); host: decode it once into this process's "
                         "memory", choices=CACHES, operational=True, sweep=True)
   log_every: int = _setting(10, "steps between metric lines", minimum=1, operational=True)
+  eval_every: int = _setting(0, "epochs between test-PE evaluations during training, the "
+                             "points of its learning curve (0: only the final one)", minimum=0,
+                             operational=True, sweep=True)
   eval_batch_size: int | None = _setting(None, "global eval batch (default: the training batch "
                                          "rounded up to the device count)", minimum=1,
                                          operational=True)

@@ -25,6 +25,7 @@ from typing import Any
 import flax
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from tfds_cloudgripper.progress import Progress
@@ -195,6 +196,7 @@ class _Setup:
   total_steps: int
   schedule: float | optax.Schedule
   optimizer: optax.GradientTransformation
+  train_mean: np.ndarray  # (12, 16) mean label of the training examples: the baseline
 
   def data_state(self, step: int) -> data.DataState:
     return data.DataState(step // self.steps_per_epoch, step % self.steps_per_epoch)
@@ -237,8 +239,10 @@ def _setup(config: TrainConfig) -> _Setup:
                      f"{config.batch_size}")
   total_steps = config.epochs * steps_per_epoch
   schedule = learning_rate_schedule(config, total_steps)
+  train_mean = evaluate.train_label_mean(run, dataclasses.asdict(config), model.image_size,
+                                         config.manual_dir)
   return _Setup(config, run, mesh, model, *sources, num_train, steps_per_epoch, total_steps,
-                schedule, make_optimizer(config, schedule))
+                schedule, make_optimizer(config, schedule), train_mean)
 
 
 def _load_init_variables(workdir: str, model: Any) -> Any:
@@ -368,9 +372,11 @@ def _global_batches(s: _Setup, start: int,
 
 
 def _loop(s: _Setup, state: TrainState, start: int, step_fn: Callable, mgr: Any,
-          log: _Log, batches: Iterator[dict]) -> TrainState:
-  """Steps `start + 1 .. total_steps`: log every `log_every` steps, checkpoint every
-  `checkpoint_every` and at each epoch end, never a state after a non-finite loss."""
+          log: _Log, batches: Iterator[dict],
+          test_point: Callable[[TrainState, int], Any]) -> TrainState:
+  """Steps `start + 1 .. total_steps`: log every `log_every` steps, a test PE every
+  `eval_every` epochs, checkpoint every `checkpoint_every` and at each epoch end, never a
+  state after a non-finite loss."""
   c = s.config
   try:
     for step in range(start + 1, s.total_steps + 1):
@@ -379,6 +385,11 @@ def _loop(s: _Setup, state: TrainState, start: int, step_fn: Callable, mgr: Any,
       end_of_epoch = step % s.steps_per_epoch == 0
       if step % c.log_every == 0 or end_of_epoch:
         log.flush()
+      epoch = step // s.steps_per_epoch
+      if (end_of_epoch and c.eval_every and epoch % c.eval_every == 0
+          and step < s.total_steps):  # the last point is the final evaluation's
+        # Before the checkpoint: a kill in between reruns this point after the resume.
+        test_point(state, step)
       if step % c.checkpoint_every == 0 or end_of_epoch:
         log.flush()
         checkpoint.save(mgr, state, s.data_state(step))
@@ -415,11 +426,23 @@ def train(config: TrainConfig, programs: ProgramCache | None = None) -> dict[str
       with Progress(s.total_steps * config.batch_size, initial=start * config.batch_size,
                     desc="train", unit="video", enabled=config.progress and primary) as bar:
         state = _loop(s, state, start, step_fn, mgr, _Log(s, writer, bar, start),
-                      _global_batches(s, start, resident))
+                      _global_batches(s, start, resident),
+                      lambda st, step: _test_point(s, st, step, writer, programs))
       mgr.wait_until_finished()
       return _finish(s, state, writer, programs)
     finally:
       writer.close()
+
+
+def _test_point(s: _Setup, state: TrainState, step: int, writer: metrics.MetricWriter,
+                programs: ProgramCache) -> dict[str, Any]:
+  """Evaluates `state` on the test split; writes the learning curve's point at `step`."""
+  c = s.config
+  eval_batch = c.eval_batch_size or evaluate.eval_batch_size(c.batch_size, s.mesh)
+  ev = evaluate.evaluate(s.model, state.variables(), s.test_source, eval_batch, s.mesh,
+                         train_mean=s.train_mean, workers=c.workers, programs=programs)
+  writer.write(step, {f"test/{k}": ev[k] for k in ("pe", "pe_train_mean", "pe_zeros", "skill")})
+  return ev
 
 
 def _finish(s: _Setup, state: TrainState, writer: metrics.MetricWriter,
@@ -428,12 +451,7 @@ def _finish(s: _Setup, state: TrainState, writer: metrics.MetricWriter,
   c = s.config
   variables = state.variables()
   checkpoint.save_variables(s.run.variables_dir, variables)
-  eval_batch = c.eval_batch_size or evaluate.eval_batch_size(c.batch_size, s.mesh)
-  train_mean = evaluate.train_label_mean(s.run, dataclasses.asdict(c), s.model.image_size,
-                                         c.manual_dir)
-  ev = evaluate.evaluate(s.model, variables, s.test_source, eval_batch, s.mesh,
-                         train_mean=train_mean, workers=c.workers, progress=c.progress,
-                         programs=programs)
+  ev = _test_point(s, state, int(parallel.to_host(state.step)), writer, programs)
   evaluate.save_evaluation(ev, s.run, c.subset, trained_on=c.subset, variant=c.variant,
                            preset=c.preset)
   result = {**{k: ev[k] for k in ("pe", "pe_zeros", "pe_train_mean", "skill")},
@@ -444,7 +462,6 @@ def _finish(s: _Setup, state: TrainState, writer: metrics.MetricWriter,
             "processes": jax.process_count(), "platform": jax.devices()[0].platform,
             "params_sha256": checkpoint.params_sha256(state.params),
             "variables_sha256": checkpoint.params_sha256(variables)}
-  writer.write(result["steps"], {"test/pe": result["pe"]}, jsonl=False)
   if jax.process_index() == 0:
     s.run.write_result(result)
   return result
