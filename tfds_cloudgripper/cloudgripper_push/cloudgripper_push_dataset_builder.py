@@ -215,6 +215,7 @@ class Builder(tfds.core.ShardBasedBuilder):
     if num_workers < 0:
       raise ValueError(f"num_workers must be >= 0, got {num_workers}")
     self._num_workers = num_workers
+    self._shards: dict[str, list[Any]] | None = None  # set only while a build writes them
     super().__init__(**kwargs)
 
   def _create_builder_config(self, builder_config, version):
@@ -259,110 +260,127 @@ class Builder(tfds.core.ShardBasedBuilder):
     )
 
   def _download_and_prepare(self, dl_manager, download_config=None) -> None:
-    self._skipped: list[dict[str, str]] = []
-    self._found: dict[str, int] = {}
-    self._pool: decode.DecodePool | None = None
-    self._shards_started = 0
+    # Everything one build accumulates is local here: the recordings, the worker pool, the
+    # log of what was skipped. tfds asks for the shards through _shard_iterators_per_split
+    # with nothing but dl_manager, so the planned shards cross over in self._shards, set
+    # only while tfds writes them.
+    cfg = self.builder_config
+    by_split = _recordings_by_split(Path(str(dl_manager.manual_dir)), cfg)
+    log = _BuildLog(found={split: len(recs) for split, recs in by_split.items()})
+    frames_root = self.data_path / "_frames"  # in the incomplete dir: tfds deletes it on failure
+    workers = min(self._num_workers or multiprocessing.cpu_count(),
+                  sum(log.found.values()))
     try:
-      super()._download_and_prepare(dl_manager, download_config)
+      with decode.DecodePool(workers) as pool:
+        self._shards = _plan_shards(by_split, cfg, pool, frames_root, log)
+        super()._download_and_prepare(dl_manager, download_config)
     finally:
-      if self._pool is not None:
-        self._pool.close()
-        self._pool = None
-      if self._frames_root.exists():
-        self._frames_root.rmtree()
-    self._check_and_report()
-
-  @property
-  def _frames_root(self) -> epath.Path:
-    # Inside the incomplete dataset directory: tfds deletes it if the build dies.
-    return self.data_path / "_frames"
+      self._shards = None
+      if frames_root.exists():
+        frames_root.rmtree()
+    examples = {split: self.info.splits[split].num_examples for split in SPLITS}
+    # During the build self.data_path is a temporary sibling of the final directory.
+    _check_and_report(log, cfg, examples, self.data_path,
+                      self.data_path.parent / str(self.version))
 
   def _shard_iterators_per_split(self, dl_manager) -> dict[str, list[Any]]:
-    cfg = self.builder_config
-    manual_dir = Path(str(dl_manager.manual_dir))
-    recordings = layout.find_recordings(
-        manual_dir, cfg.subset, layout.resolve_folder_map(cfg.folder_map))
-    by_split = {split: [r for r in recordings if r.split == split] for split in SPLITS}
-    for split, recs in by_split.items():
-      if not recs:
-        raise BuildError(
-            f"{manual_dir}: subset {cfg.subset!r} has no {split} recordings "
-            f"({'inside' if split == 'test' else 'outside'} Test/ folders)")
-      self._found[split] = len(recs)
-    logging.info("%s: %s", cfg.name, ", ".join(f"{len(v)} {k}" for k, v in by_split.items()))
-    workers = min(self._num_workers or multiprocessing.cpu_count(), len(recordings))
-    self._pool = decode.DecodePool(workers)
-    spec = cfg.decode_spec()
-    per = cfg.recordings_per_shard
-    return {
-        split: [functools.partial(self._generate_shard, recs[i:i + per], spec)
-                for i in range(0, len(recs), per)]
-        for split, recs in by_split.items()
-    }
+    return self._shards
 
-  def _generate_shard(self, recordings: list[layout.Recording],
-                      spec: decode.DecodeSpec) -> Iterator[tuple[str, dict[str, Any]]]:
-    pool = self._pool or decode.DecodePool(1)
-    self._shards_started += 1
-    shard_dir = self._frames_root / f"{self._shards_started:05d}"
-    shard_dir.mkdir(parents=True)
-    jobs = [(r, spec, str(shard_dir / f"{i:05d}")) for i, r in enumerate(recordings)]
-    outcomes = pool.imap(decode.decode_or_skip, jobs)
-    for rec in recordings:
-      try:
-        example, skip = next(outcomes)
-      except decode.WorkerDied as e:
-        # Not a bad recording to skip: the process died (killed, out of memory, a crash in
-        # OpenCV), and whatever killed it may kill the next one too.
-        raise BuildError(f"cloudgripper_push/{self.builder_config.name}: decoding "
-                         f"{e.job[0].id} failed: {e}") from e
-      if example is None:
-        kind, reason = skip
-        logging.warning("skipping %s: %s", rec.id, reason)
-        self._skipped.append({"id": rec.id, "split": rec.split, "kind": kind, "reason": reason})
-        continue
-      yield rec.id, example
-    # tfds encoded (read) each example's files before asking for the next one.
-    shard_dir.rmtree()
 
-  def _check_and_report(self) -> None:
-    """Writes skipped.json; fails the build on an empty split or too many skips."""
-    cfg = self.builder_config
-    total = sum(self._found.values())
-    kinds = collections.Counter(s["kind"] for s in self._skipped)
-    report = {
-        "config": cfg.name,
-        "subset": cfg.subset,
-        "recordings": self._found,
-        "examples": {split: self.info.splits[split].num_examples for split in SPLITS},
-        "skipped_count": len(self._skipped),
-        "skipped_by_kind": dict(kinds),
-        "skipped": self._skipped,
-    }
-    text = json.dumps(report, indent=1)
-    (self.data_path / SKIPPED_FILE).write_text(text)
-    if self._skipped:
-      logging.warning("%s: skipped %d of %d recordings (%s); details in %s", cfg.name,
-                      len(self._skipped), total,
-                      ", ".join(f"{k}: {v}" for k, v in kinds.most_common()),
-                      self._final_dir() / SKIPPED_FILE)
-    problems = [f"split {split!r} is empty: all {self._found[split]} recordings skipped"
-                for split in SPLITS if report["examples"][split] == 0]
-    if len(self._skipped) > cfg.max_skipped_fraction * total:
-      problems.append(f"{len(self._skipped)} of {total} recordings skipped, more than "
-                      f"max_skipped_fraction={cfg.max_skipped_fraction}")
-    # The incomplete dataset directory is deleted on failure: keep the report beside it.
-    failed = self.data_path.parent / f"{self.version}-{SKIPPED_FILE}"
-    if not problems:
-      failed.unlink(missing_ok=True)  # from an earlier failed build
-    else:
-      failed.write_text(text)
-      examples = "; ".join(f"{s['id']}: {s['reason']}" for s in self._skipped[:5])
+@dataclasses.dataclass
+class _BuildLog:
+  """What one build saw: recordings found per split, and those skipped (appended as the
+  shards are decoded), for skipped.json and the build's pass/fail check."""
+
+  found: dict[str, int]
+  skipped: list[dict[str, str]] = dataclasses.field(default_factory=list)
+
+
+def _recordings_by_split(manual_dir: Path, cfg: CloudgripperPushConfig
+                         ) -> dict[str, list[layout.Recording]]:
+  recordings = layout.find_recordings(
+      manual_dir, cfg.subset, layout.resolve_folder_map(cfg.folder_map))
+  by_split = {split: [r for r in recordings if r.split == split] for split in SPLITS}
+  for split, recs in by_split.items():
+    if not recs:
       raise BuildError(
-          f"cloudgripper_push/{cfg.name}: {'; '.join(problems)}. Skipped by kind: "
-          f"{dict(kinds.most_common())}. First: {examples}. Full list: {failed}")
+          f"{manual_dir}: subset {cfg.subset!r} has no {split} recordings "
+          f"({'inside' if split == 'test' else 'outside'} Test/ folders)")
+  logging.info("%s: %s", cfg.name, ", ".join(f"{len(v)} {k}" for k, v in by_split.items()))
+  return by_split
 
-  def _final_dir(self) -> epath.Path:
-    # During the build self.data_path is a temporary sibling of the final directory.
-    return self.data_path.parent / str(self.version)
+
+def _plan_shards(by_split: dict[str, list[layout.Recording]], cfg: CloudgripperPushConfig,
+                 pool: decode.DecodePool, frames_root: epath.Path, log: _BuildLog
+                 ) -> dict[str, list[Any]]:
+  """Per split, one example generator per `recordings_per_shard` recordings, in the raw
+  tree's order; each spills its frames under its own directory of `frames_root`."""
+  spec, per = cfg.decode_spec(), cfg.recordings_per_shard
+  return {
+      split: [functools.partial(_generate_shard, recs[i:i + per], spec, pool,
+                                frames_root / f"{split}-{i // per:05d}", log, cfg.name)
+              for i in range(0, len(recs), per)]
+      for split, recs in by_split.items()
+  }
+
+
+def _generate_shard(recordings: list[layout.Recording], spec: decode.DecodeSpec,
+                    pool: decode.DecodePool, shard_dir: epath.Path, log: _BuildLog,
+                    config_name: str) -> Iterator[tuple[str, dict[str, Any]]]:
+  shard_dir.mkdir(parents=True)
+  jobs = [(r, spec, str(shard_dir / f"{i:05d}")) for i, r in enumerate(recordings)]
+  outcomes = pool.imap(decode.decode_or_skip, jobs)
+  for rec in recordings:
+    try:
+      example, skip = next(outcomes)
+    except decode.WorkerDied as e:
+      # Not a bad recording to skip: the process died (killed, out of memory, a crash in
+      # OpenCV), and whatever killed it may kill the next one too.
+      raise BuildError(f"cloudgripper_push/{config_name}: decoding "
+                       f"{e.job[0].id} failed: {e}") from e
+    if example is None:
+      kind, reason = skip
+      logging.warning("skipping %s: %s", rec.id, reason)
+      log.skipped.append({"id": rec.id, "split": rec.split, "kind": kind, "reason": reason})
+      continue
+    yield rec.id, example
+  # tfds encoded (read) each example's files before asking for the next one.
+  shard_dir.rmtree()
+
+
+def _check_and_report(log: _BuildLog, cfg: CloudgripperPushConfig, examples: dict[str, int],
+                      data_path: epath.Path, final_dir: epath.Path) -> None:
+  """Writes skipped.json into `data_path`; fails the build on an empty split or too many
+  skips (`final_dir` is where the records land when the build succeeds)."""
+  skipped, total = log.skipped, sum(log.found.values())
+  kinds = collections.Counter(s["kind"] for s in skipped)
+  report = {
+      "config": cfg.name,
+      "subset": cfg.subset,
+      "recordings": log.found,
+      "examples": examples,
+      "skipped_count": len(skipped),
+      "skipped_by_kind": dict(kinds),
+      "skipped": skipped,
+  }
+  text = json.dumps(report, indent=1)
+  (data_path / SKIPPED_FILE).write_text(text)
+  if skipped:
+    logging.warning("%s: skipped %d of %d recordings (%s); details in %s", cfg.name,
+                    len(skipped), total, ", ".join(f"{k}: {v}" for k, v in kinds.most_common()),
+                    final_dir / SKIPPED_FILE)
+  problems = [f"split {split!r} is empty: all {log.found[split]} recordings skipped"
+              for split in SPLITS if examples[split] == 0]
+  if len(skipped) > cfg.max_skipped_fraction * total:
+    problems.append(f"{len(skipped)} of {total} recordings skipped, more than "
+                    f"max_skipped_fraction={cfg.max_skipped_fraction}")
+  # The incomplete dataset directory is deleted on failure: keep the report beside it.
+  failed = data_path.parent / f"{final_dir.name}-{SKIPPED_FILE}"
+  if not problems:
+    failed.unlink(missing_ok=True)  # from an earlier failed build
+  else:
+    failed.write_text(text)
+    first = "; ".join(f"{s['id']}: {s['reason']}" for s in skipped[:5])
+    raise BuildError(
+        f"cloudgripper_push/{cfg.name}: {'; '.join(problems)}. Skipped by kind: "
+        f"{dict(kinds.most_common())}. First: {first}. Full list: {failed}")
