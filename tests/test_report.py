@@ -88,6 +88,32 @@ def test_plots_are_written(tmp_path):
   assert report.plot_fig5(records[:3], tmp_path / "none.png") is None
 
 
+def _scored(variant, train, test, pe, baseline):
+  return {**_record(variant, train, test, pe), "train": train, "pe_train_mean": baseline,
+          "skill": 1 - pe / baseline}
+
+
+def test_report_says_in_words_which_cells_do_not_beat_their_constant():
+  records = [_scored("maxvit", "ball_single", "ball_single", 600.0, 2000.0),
+             _scored("maxvit", "cube_single", "cube_single", 1000.0, 2000.0),
+             _scored("maxvit", "ball_single", "ball_double", 2100.0, 2000.0)]
+  text = report.learning_markdown(records, "scratch")
+  assert "median PE / PE(train mean) 0.40, worst 0.50" in text  # the two self cells
+  assert "1 of 3 evaluations do **not** beat" in text
+  assert "trained on `ball_single`, tested on `ball_double`: PE 2100, constant 2000" in text
+  assert "cube_single`, tested" not in text
+  text = report.table1_markdown(records, "scratch", ["maxvit"])
+  assert "| VOT-MaxViT | 0.70/-- |" in text  # ball_single's skill; Single has no cross cell
+  assert "0.70/-0.05" not in text and "0.50/--" in text  # ball_double has no self cell
+
+
+def test_learning_curves_plot_against_the_constant(tmp_path):
+  curves = {"scratch": {"maxvit/scratch/ball_single": [(4, 2500.0, 2000.0), (8, 900.0, 2000.0)],
+                        "maxvit/scratch/cube_single": []}}
+  assert report.plot_learning_curves(curves, tmp_path / "c.png").stat().st_size > 1000
+  assert report.plot_learning_curves({"scratch": {"a": []}}, tmp_path / "none.png") is None
+
+
 def test_simulated_report_says_so():
   text = report.report_markdown(_table1_records() + _table2_records(), name="smoke", group="scratch",
                                 variants=["maxvit"], reports=["table1", "table2"],

@@ -114,16 +114,35 @@ def _fmt(value: float | None) -> str:
   return "--" if value is None else f"{value:.0f}"
 
 
+def _fmt_skill(value: float | None) -> str:
+  return "--" if value is None else f"{value:.2f}"
+
+
+def skill_lookup(records: Iterable[Mapping], group: str) -> dict[tuple[str, str, str], float]:
+  """(variant, train subset, test subset) -> skill (1 - PE / PE of the train-mean constant)."""
+  return {(r["variant"], r["train_subset"], r["test"]): float(r["skill"])
+          for r in records if r["train_group"] == group and r.get("skill") is not None}
+
+
+def table1_skill_cells(skill: Mapping[tuple[str, str, str], float],
+                       variants: Sequence[str]) -> dict[str, dict[str, tuple]]:
+  """variant -> subset -> (skill of the model trained on it, skill of the Single model on
+  it): the two evaluations behind Table I's PE and GP."""
+  return {v: {s: (skill.get((v, s, s)),
+                  skill.get((v, _single_of(s), s)) if s != _single_of(s) else None)
+              for s in TABLE1_COLUMNS} for v in variants}
+
+
 def _markdown_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
   lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
   lines += ["| " + " | ".join(row) + " |" for row in rows]
   return "\n".join(lines)
 
 
-def _table1_markdown(cells: Mapping[str, Mapping[str, tuple]]) -> str:
+def _table1_markdown(cells: Mapping[str, Mapping[str, tuple]], fmt=_fmt) -> str:
   header = ["", *(f"{s.split('_', 1)[0].title()} {TABLE1_SHORT[s.split('_', 1)[1]]}"
                   for s in TABLE1_COLUMNS)]
-  rows = [[VARIANT_TITLES.get(v, v), *(f"{_fmt(pe)}/{_fmt(gp)}" for pe, gp in row.values())]
+  rows = [[VARIANT_TITLES.get(v, v), *(f"{fmt(a)}/{fmt(b)}" for a, b in row.values())]
           for v, row in cells.items()]
   return _markdown_table(header, rows)
 
@@ -139,12 +158,17 @@ def _table2_markdown(rows: Mapping[str, Sequence[float | None]]) -> str:
 def table1_markdown(records: Sequence[Mapping], group: str, variants: Sequence[str]) -> str:
   """Table I (PE/GP) for the sweep, then the paper's, clearly labelled."""
   ours = _table1_markdown(table1_cells(pe_lookup(records, group), variants))
+  skill = _table1_markdown(table1_skill_cells(skill_lookup(records, group), variants),
+                           _fmt_skill)
   paper = _table1_markdown({v: {s: row[s] for s in TABLE1_COLUMNS}
                             for v, row in _paper(PAPER_TABLE1, variants).items()})
   return (f"### Table I: PE/GP, trained from scratch (group `{group}`)\n\n"
           "PE of the model trained on each subset, on its own test split / GP of the model "
           "trained on Single (of the same object) on that subset. `--`: not in this sweep.\n\n"
           f"**This sweep**\n\n{ours}\n\n"
+          "**Skill of the same two evaluations** (1 - PE / PE of predicting the model's "
+          "training mean grid on the same videos: 0 is no better than that constant, 1 is "
+          f"perfect)\n\n{skill}\n\n"
           f"**The paper (real data, paper preset, Table I), for comparison**\n\n{paper}\n")
 
 
@@ -181,13 +205,16 @@ def finetune_curves(records: Sequence[Mapping]) -> dict[str, dict[str, list[tupl
 
 def fig5_markdown(records: Sequence[Mapping]) -> str:
   curves = finetune_curves(records)
+  skill = {(r["variant"], r["test"], r.get("finetune_size") or 0): r.get("skill")
+           for r in records if r["test"] == r["train_subset"] or r.get("finetune_size") is None}
   rows = []
   for variant, subsets in curves.items():
     for subset, points in subsets.items():
       rows.append([VARIANT_TITLES.get(variant, variant), subset,
-                   ", ".join(f"{n}: {pe:.0f}" for n, pe in points)])
-  table = _markdown_table(["variant", "fine-tuned on", "set size: PE (0 = pre-trained only)"],
-                          rows)
+                   ", ".join(f"{n}: {pe:.0f} ({_fmt_skill(skill.get((variant, subset, n)))})"
+                             for n, pe in points)])
+  table = _markdown_table(["variant", "fine-tuned on",
+                           "set size: PE (skill); 0 = pre-trained only"], rows)
   return f"### Fig. 5: PE vs fine-tuning set size\n\n{table}\n\n![Fig. 5](plots/fig5_finetune.png)\n"
 
 
@@ -278,6 +305,62 @@ def plot_predictions(examples: Sequence[Mapping[str, np.ndarray]], path: Path,
   return path
 
 
+def learning_markdown(records: Sequence[Mapping], group: str) -> str:
+  """Did the models learn? Each PE against the constant that predicts the training mean
+  grid, on the same videos: the self cells' ratios, and every evaluation that does not
+  beat its constant named in words."""
+  scored = [r for r in records if r.get("pe_train_mean")]
+  own = [r["pe"] / r["pe_train_mean"] for r in scored
+         if r["train_group"] == group and r["test"] == r["train_subset"]]
+  lines = ["### Did the models learn?\n",
+           "A PE means something only beside a constant: `PE / PE(train mean)` compares each "
+           "model with predicting its own training split's mean grid on the same test videos "
+           "(below 1: the model beats the constant).\n"]
+  if own:
+    lines.append(f"- Self cells of `{group}` (trained and tested on one subset): "
+                 f"{len(own)}; median PE / PE(train mean) {np.median(own):.2f}, worst "
+                 f"{max(own):.2f}, best {min(own):.2f}.")
+  worse = [r for r in scored if r["pe"] >= r["pe_train_mean"]]
+  if not scored:
+    lines.append("- No evaluation has a baseline yet.")
+  elif not worse:
+    lines.append(f"- All {len(scored)} evaluations beat their train-mean constant.")
+  else:
+    lines.append(f"- {len(worse)} of {len(scored)} evaluations do **not** beat their train-mean "
+                 "constant, so their PE says nothing about the model:")
+    lines += [f"  - {VARIANT_TITLES.get(r['variant'], r['variant'])} trained on "
+              f"`{r['train']}`, tested on `{r['test']}`: PE {r['pe']:.0f}, constant "
+              f"{r['pe_train_mean']:.0f}" for r in worse]
+  return "\n".join(lines) + "\n"
+
+
+def plot_learning_curves(curves: Mapping[str, Mapping[str, Sequence[tuple[int, float, float]]]],
+                         path: Path) -> Path | None:
+  """Test PE / PE(train-mean constant) against the training step, one panel per train
+  group and one line per cell (`curves`: group -> cell -> [(step, pe, pe_train_mean)]);
+  the constant is the line at 1."""
+  curves = {g: {c: p for c, p in cells.items() if p} for g, cells in curves.items()}
+  curves = {g: cells for g, cells in curves.items() if cells}
+  if not curves:
+    return None
+  fig = Figure(figsize=(6 * len(curves), 4))
+  axes = fig.subplots(1, len(curves), squeeze=False)
+  for ax, (group, cells) in zip(axes[0], curves.items(), strict=True):
+    for cell, points in sorted(cells.items()):
+      steps, pes, baselines = zip(*points, strict=True)
+      ax.plot(steps, np.divide(pes, baselines), marker=".", linewidth=1, label=cell)
+    ax.axhline(1.0, color="black", linestyle="--", linewidth=1.5,
+               label="train-mean constant")
+    ax.set(title=f"learning curves: {group}", xlabel="training step",
+           ylabel="test PE / PE(train-mean constant)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, ncol=2)
+  fig.tight_layout()
+  path.parent.mkdir(parents=True, exist_ok=True)
+  fig.savefig(path, dpi=110)
+  return path
+
+
 def report_markdown(records: Sequence[Mapping], *, name: str, group: str,
                     variants: Sequence[str], reports: Sequence[str], simulated: bool,
                     plots: Sequence[Path] = ()) -> str:
@@ -290,6 +373,7 @@ def report_markdown(records: Sequence[Mapping], *, name: str, group: str,
                  "pipeline and show trends, they do not reproduce the paper.\n")
   parts.append(f"{len(records)} evaluations. PE is on the 255 scale "
                "(mean over the 12x16 cells of (255 R - 255 P)^2, over the test split).\n")
+  parts.append(learning_markdown(records, group))
   if "table1" in reports:
     parts.append(table1_markdown(records, group, variants))
   if "table2" in reports:

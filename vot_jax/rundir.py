@@ -19,6 +19,7 @@ can be moved as a whole; `workdir` itself is never stored. Old files that say
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -152,6 +153,22 @@ class RunDir:
       return np.load(self.label_mean_file, allow_pickle=False)
     except FileNotFoundError:
       return None
+
+  def read_curve(self) -> list[tuple[int, float, float]]:
+    """The learning curve in metrics.jsonl: [(step, test PE, PE of the train-mean
+    constant)], one point per step (the last line of a step rewritten by a resume wins)."""
+    if not self.metrics_file.exists():
+      return []
+    points = {}
+    for line in self.metrics_file.read_text().splitlines():
+      try:
+        record = json.loads(line)
+      except json.JSONDecodeError:
+        break  # a line cut short by a kill ends the file's valid part
+      if "test/pe" in record:
+        points[int(record["step"])] = (float(record["test/pe"]),
+                                       float(record["test/pe_train_mean"]))
+    return [(step, *points[step]) for step in sorted(points)]
 
   # results ----------------------------------------------------------------
 
