@@ -133,6 +133,34 @@ def test_training_mode_uses_dropout_and_updates_batch_stats():
   assert jax.tree.structure(updates["batch_stats"]) == jax.tree.structure(variables["batch_stats"])
 
 
+@pytest.mark.parametrize("variant", ["maxvit", "swin"])
+def test_remat_blocks_changes_memory_not_the_function(variant):
+  # One stage of the tiny preset's blocks at 32 px, one temporal layer: quick to compile.
+  small = ({"dims": (16,), "depths": (1,)} if variant == "maxvit" else
+           {"depths": (2,), "heads": (2,), "downscaling": (4,)})
+  plain, remat = (create_model(variant, "tiny", image_size=32, temporal_depth=1, remat_blocks=r,
+                               **small) for r in (False, True))
+  video = _video(b=2, t=2, s=32)
+  variables = jax.jit(plain.init)({"params": _key(0)}, video)
+  assert jax.tree.structure(jax.eval_shape(remat.init, {"params": _key(0)}, video)) == (
+    jax.tree.structure(variables))
+
+  def loss(model, params):
+    out, _ = model.apply({**variables, "params": params}, video, train=True,
+                         rngs={"dropout": _key(1)}, mutable=["batch_stats"])
+    return jnp.mean(out**2)
+
+  grads = {m: jax.jit(jax.grad(functools.partial(loss, m)))(variables["params"])
+           for m in (plain, remat)}
+  for a, b in zip(jax.tree.leaves(grads[plain]), jax.tree.leaves(grads[remat]), strict=True):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+  # The backward pass recomputes the blocks: the gradient's program holds remat regions.
+  jaxpr = str(jax.make_jaxpr(jax.grad(functools.partial(loss, remat)))(variables["params"]))
+  assert "checkpoint" in jaxpr or "remat" in jaxpr
+  assert "checkpoint" not in str(jax.make_jaxpr(jax.grad(functools.partial(loss, plain)))(
+    variables["params"]))
+
+
 def test_create_model_errors():
   with pytest.raises(ValueError, match=r"unknown variant 'vit'.*maxvit"):
     create_model("vit")

@@ -54,6 +54,10 @@ class MaxViTConfig:
   # How the second attention's windows go back into the map: None, the inverse of its own
   # partition; "grid", as the reference's MaxViT-2 does after block attention (see above).
   second_merge: str | None = None
+  # Recompute each block's activations in the backward pass instead of storing them
+  # (nn.remat): less training memory for about one more forward pass of the encoder. The
+  # parameters and the function are the same either way.
+  remat_blocks: bool = False
 
   def __post_init__(self):
     if len(self.dims) != len(self.depths) or not self.dims:
@@ -334,7 +338,7 @@ class MaxViTBlock(nn.Module):
   param_dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
+  def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
     c = self.config
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
     x = MBConv(
@@ -357,7 +361,9 @@ class MaxViT(nn.Module):
     # The reference stem has no activation between its two convolutions.
     x = conv(c.stem_dim, 9 * x.shape[-1], 3, stride=2, name="stem_0", **kw)(x)
     x = conv(c.stem_dim, 9 * c.stem_dim, 3, name="stem_1", **kw)(x)
+    # `train` positional: remat treats it as static (argument 2, counting the module).
+    block = nn.remat(MaxViTBlock, static_argnums=(2,)) if c.remat_blocks else MaxViTBlock
     for stage, (dim, depth) in enumerate(zip(c.dims, c.depths, strict=True)):
       for i in range(depth):
-        x = MaxViTBlock(dim, i == 0, c, name=f"stage{stage}_block{i}", **kw)(x, train=train)
+        x = block(dim, i == 0, c, name=f"stage{stage}_block{i}", **kw)(x, train)
     return x

@@ -38,6 +38,8 @@ class SwinConfig:
   head_dim: int = 32
   window: int = 7
   downscaling: tuple[int, ...] = (4, 2, 2, 2)
+  # Recompute each block's activations in the backward pass (nn.remat); see MaxViTConfig.
+  remat_blocks: bool = False
 
   def __post_init__(self):
     if not len(self.depths) == len(self.heads) == len(self.downscaling) or not self.depths:
@@ -154,6 +156,7 @@ class Swin(nn.Module):
     del train  # The reference Swin has neither dropout nor batch statistics.
     c = self.config
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+    block = nn.remat(SwinBlock) if c.remat_blocks else SwinBlock
     for stage, (dim, depth, heads, f) in enumerate(
       zip(c.dims, c.depths, c.heads, c.downscaling, strict=True)
     ):
@@ -168,7 +171,7 @@ class Swin(nn.Module):
         **kw,
       )(x)
       for i in range(depth):
-        x = SwinBlock(
+        x = block(
           heads, c.head_dim, c.window, shifted=i % 2 == 1, name=f"stage{stage}_block{i}", **kw
         )(x)
     return x
