@@ -84,7 +84,8 @@ top = tuple(int(x) for x in '$TOP'.split('x'))
 simulate_dataset('$DATA/raw', [get_subset('ball_single')], n_train=$TRAIN_VIDEOS, n_test=4,
                  seed=0, top_size=top, bottom_size=(160, 120), workers=8, progress=False)
 size = create_model('$VARIANT', '$PRESET').image_size
-data.prepare('ball_single', image_size=size, data_dir='$DATA/prepared', manual_dir='$DATA/raw')
+data.build_if_missing('ball_single', image_size=size, data_dir='$DATA/prepared',
+                      manual_dir='$DATA/raw')
 "
 
 stage model_step "${LIMITS[1]}" "$PY" "$ROOT/bench/model_step.py" "${MODEL_STEP[@]}"

@@ -41,7 +41,8 @@ def main() -> None:
   simulate_dataset(raw, [get_subset("ball_single")], 16, 4, seed=0, top_size=(128, 72),
                    bottom_size=(160, 120), progress=False)
   size = create_model(args.variant, "tiny").image_size
-  data.prepare("ball_single", image_size=size, data_dir=str(tfds_dir), manual_dir=str(raw))
+  data.build_if_missing("ball_single", image_size=size, data_dir=str(tfds_dir),
+                        manual_dir=str(raw))
   sweep.enable_compilation_cache(root / "jax_cache")
 
   def cell(name: str, programs: ProgramCache | None) -> float:

@@ -110,9 +110,9 @@ def main(argv: list[str] | None = None) -> int:
                        n_test=1, seed=0, top_size=(2 * s, max(s, (2 * s * 9) // 16)),
                        bottom_size=(160, 120), workers=max(1, (os.cpu_count() or 1) // 2),
                        progress=False)
-    source = data.open_split("ball_single", "train", image_size=s,
-                             data_dir=args.data_dir or os.path.join(tmp, "prepared"),
-                             manual_dir=manual)
+    data_dir = args.data_dir or os.path.join(tmp, "prepared")
+    data.build_if_missing("ball_single", image_size=s, data_dir=data_dir, manual_dir=manual)
+    source = data.open_split("ball_single", "train", image_size=s, data_dir=data_dir)
     n = len(source)
     epochs = -(-needed // data.steps_per_epoch(n, args.batch_size))
     position = data.DataState()

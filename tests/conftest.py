@@ -73,7 +73,8 @@ def mini(tmp_path_factory, cpu_env) -> Mini:
   simulate_dataset(raw, [get_subset("ball_single"), get_subset("ball_double")], n_train=16,
                    n_test=5, seed=0, top_size=(64, 36), bottom_size=(160, 120), progress=False)
   records = tmp_path_factory.mktemp("mini_records")
-  data.prepare("ball_single", image_size=64, data_dir=str(records), manual_dir=str(raw))
+  data.build_if_missing("ball_single", image_size=64, data_dir=str(records),
+                        manual_dir=str(raw))
   return Mini(raw, records, cpu_env)
 
 

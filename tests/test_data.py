@@ -19,8 +19,9 @@ def dataset(tmp_path_factory):
   raw, data_dir = tmp / "raw", tmp / "prepared"
   simulate_dataset(raw, [get_subset("ball_single")], n_train=11, n_test=5, seed=0,
                    top_size=(64, 36), bottom_size=(160, 120), progress=False)
-  train = data.open_split("ball_single", "train", image_size=SIZE, data_dir=str(data_dir),
-                          manual_dir=str(raw))
+  data.build_if_missing("ball_single", image_size=SIZE, data_dir=str(data_dir),
+                        manual_dir=str(raw))
+  train = data.open_split("ball_single", "train", image_size=SIZE, data_dir=str(data_dir))
   test = data.open_split("ball_single", "test", image_size=SIZE, data_dir=str(data_dir))
   return {"raw": raw, "data_dir": data_dir, "train": train, "test": test}
 
@@ -127,8 +128,16 @@ def test_eval_batches_pad_and_mask_every_example_once(dataset):
   assert rows == ids
 
 
-def test_missing_data_needs_the_manual_dir(dataset, tmp_path):
-  with pytest.raises(FileNotFoundError, match="--manual-dir"):
-    data.open_split("ball_single", "train", image_size=SIZE, data_dir=str(tmp_path))
-  path = data.prepare("ball_single", image_size=SIZE, data_dir=str(dataset["data_dir"]))
-  assert path.endswith("ball_single_s32/1.0.0")
+def test_opening_missing_data_names_how_to_build_it_and_builds_nothing(dataset, tmp_path):
+  empty = tmp_path / "prepared"
+  with pytest.raises(data.NotPreparedError) as e:
+    data.open_split("ball_single", "train", image_size=SIZE, data_dir=str(empty))
+  assert str(e.value).startswith(str(empty / "cloudgripper_push" / "ball_single_s32" / "1.0.0"))
+  assert (f"python -m tfds_cloudgripper.build --subset ball_single --image-size {SIZE} "
+          f"--data-dir {empty} --manual-dir RAW") in str(e.value)
+  with pytest.raises(data.NotPreparedError, match="--manual-dir RAW to train or evaluate"):
+    data.label_mean("ball_single", image_size=SIZE, data_dir=str(empty))
+  assert not empty.exists()
+  # Prepared data is never built again: the raw recordings are not even looked for.
+  data.build_if_missing("ball_single", image_size=SIZE, data_dir=str(dataset["data_dir"]),
+                        manual_dir=str(tmp_path / "no_raw_here"))

@@ -11,7 +11,7 @@ import pytest
 
 from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import get_subset
-from vot_jax import evaluate
+from vot_jax import data, evaluate
 from vot_jax.import_torch_cli import main
 from vot_jax.models import VARIANTS, create_model, export_torch, import_torch
 from vot_jax.models.import_torch import (
@@ -152,7 +152,7 @@ def test_cli_writes_a_workdir_that_evaluate_runs(tmp_path, capsys):
           "--manual-dir", str(raw)]
   assert evaluate.main(argv) == 0
   saved = np.load(workdir / "eval" / "ball_single.npz")
-  source = evaluate.open_test_split("ball_single", 64, str(data_dir), None)
+  source = data.open_split("ball_single", "test", image_size=64, data_dir=str(data_dir))
   video = np.stack([source[i]["video"] for i in range(2)])
   np.testing.assert_allclose(saved["pred"], jax.jit(model.apply)(variables, video), rtol=1e-5,
                              atol=1e-5)

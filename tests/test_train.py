@@ -234,3 +234,20 @@ def test_resume_on_another_device_count_and_two_processes(mini, tmp_path):
   assert multi["processes"] == 2 and multi["devices"] == 4 and multi["steps"] == 4
   assert multi["pe"] == pytest.approx(ref["pe"], rel=1e-4)
   assert Path(tmp_path / "multi" / "result.json").exists()
+
+
+def test_the_command_builds_missing_data_and_train_only_opens_it(mini, tmp_path, monkeypatch,
+                                                                capsys):
+  from vot_jax import data
+
+  data_dir = tmp_path / "data"  # last --data-dir wins over the shared one
+  argv = mini.train_args(tmp_path / "w", "--data-dir", str(data_dir))[3:]
+  at = argv.index("--manual-dir")
+  assert train_cli.main(argv[:at] + argv[at + 2:]) == 1  # nothing to build from
+  assert "ball_single is not prepared at image size 64" in capsys.readouterr().err
+  assert not data_dir.exists()
+  trained = []
+  monkeypatch.setattr(train, "train", lambda config: trained.append(config) or {})
+  assert train_cli.main(argv) == 0
+  assert len(data.open_split("ball_single", "train", image_size=64, data_dir=str(data_dir))) == 16
+  assert trained[0].data_dir == str(data_dir)

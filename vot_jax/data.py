@@ -9,7 +9,9 @@ checkpoint stores: a resumed run reads exactly the batches an uninterrupted run
 would.
 
 Examples come from `tfds.data_source` (array_record, decoded with OpenCV, no
-TensorFlow); missing prepared data is built from the raw recordings first.
+TensorFlow). The pipeline only opens prepared records; missing ones are an error
+naming how to build them. Building is the entry points' step (`build_if_missing`,
+called by the train and evaluate commands and the sweep before they open data).
 """
 
 from __future__ import annotations
@@ -217,49 +219,56 @@ def _builder(subset: str, image_size: int, data_dir: str) -> tfds.core.DatasetBu
                        data_dir=os.fspath(data_dir), file_format="array_record")
 
 
-def prepare(subset: str, *, image_size: int, data_dir: str,
-            manual_dir: str | None = None) -> str:
-  """Makes sure `subset` is prepared at `image_size` in `data_dir`; returns its path.
+class NotPreparedError(FileNotFoundError):
+  """A sub-dataset the pipeline was asked to open is not prepared in the data dir."""
 
-  Missing data is built from the raw recordings in `manual_dir` (by process 0;
-  the others wait for it).
-  """
+
+def _prepared_builder(subset: str, image_size: int, data_dir: str) -> tfds.core.DatasetBuilder:
   builder = _builder(subset, image_size, data_dir)
   if not builder.is_prepared():
-    if manual_dir is None:
-      raise FileNotFoundError(
-          f"{builder.data_path}: {subset} is not prepared at image size {image_size}; "
-          "pass --manual-dir RAW (the raw recordings) to build it")
-    if jax.process_index() == 0:
-      from tfds_cloudgripper import build
+    raise NotPreparedError(
+        f"{builder.data_path}: {subset} is not prepared at image size {image_size}. Build it "
+        f"from the raw recordings with `python -m tfds_cloudgripper.build --subset {subset} "
+        f"--image-size {image_size} --data-dir {data_dir} --manual-dir RAW`, or pass "
+        "--manual-dir RAW to train or evaluate, which build missing data first")
+  return builder
 
-      build.build(builder.builder_config, manual_dir, data_dir)
-    if jax.process_count() > 1:
-      from jax.experimental import multihost_utils
 
-      multihost_utils.sync_global_devices(f"prepare {subset} {image_size}")
-    builder = _builder(subset, image_size, data_dir)
-  return os.fspath(builder.data_path)
+def build_if_missing(subset: str, *, image_size: int, data_dir: str, manual_dir: str) -> None:
+  """Builds `subset` at `image_size` in `data_dir` from the raw recordings in `manual_dir`
+  unless it is prepared: process 0 builds, the others wait for it. For entry points,
+  before they open data; the pipeline itself never builds."""
+  builder = _builder(subset, image_size, data_dir)
+  if builder.is_prepared():
+    return
+  if jax.process_index() == 0:
+    from tfds_cloudgripper import build
+
+    build.build(builder.builder_config, manual_dir, data_dir)
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+
+    multihost_utils.sync_global_devices(f"prepare {subset} {image_size}")
 
 
 def open_split(subset: str, split: str, *, image_size: int, data_dir: str,
-               manual_dir: str | None = None, decode_bottom_video: bool = False) -> Any:
-  """A random-access source of `subset`'s `split` (building it first if missing).
+               decode_bottom_video: bool = False) -> Any:
+  """A random-access source of `subset`'s `split`; NotPreparedError if it is not prepared.
 
   The bottom-camera preview stays JPEG bytes unless asked for (plots want it;
   training never looks at it)."""
-  prepare(subset, image_size=image_size, data_dir=data_dir, manual_dir=manual_dir)
   decoders = None if decode_bottom_video else {"bottom_video": _KeepEncoded()}
-  return _builder(subset, image_size, data_dir).as_data_source(split, decoders=decoders)
+  return _prepared_builder(subset, image_size, data_dir).as_data_source(split,
+                                                                         decoders=decoders)
 
 
-def label_mean(subset: str, *, image_size: int, data_dir: str, manual_dir: str | None = None,
+def label_mean(subset: str, *, image_size: int, data_dir: str,
                max_examples: int | None = None) -> np.ndarray:
   """(12, 16) float32: the mean label grid of the training examples a run uses (the
   first `max_examples` in record order), read without decoding any video."""
-  prepare(subset, image_size=image_size, data_dir=data_dir, manual_dir=manual_dir)
   labels_only = {"video": _KeepEncoded(), "bottom_video": _KeepEncoded()}
-  source = _builder(subset, image_size, data_dir).as_data_source("train", decoders=labels_only)
+  source = _prepared_builder(subset, image_size, data_dir).as_data_source(
+      "train", decoders=labels_only)
   n = num_train_examples(source, max_examples)
   total = np.zeros_like(np.asarray(source[0]["label"], np.float64))
   for i in range(n):

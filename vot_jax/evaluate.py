@@ -170,37 +170,37 @@ def load_trained(workdir: str | os.PathLike,
   return model, checkpoint.restore_variables(run.variables_dir, target), config
 
 
-def train_label_mean(run: RunDir, config: dict[str, Any], image_size: int,
-                     manual_dir: str | None = None) -> np.ndarray:
+def train_label_mean(run: RunDir, config: dict[str, Any], image_size: int) -> np.ndarray:
   """The run's training mean label grid: saved by training, else (e.g. imported weights)
   computed from its config's subset and training-example count, then saved."""
   grid = run.read_label_mean()
   if grid is None:
     grid = data.label_mean(config["subset"], image_size=image_size,
-                           data_dir=config["data_dir"], manual_dir=manual_dir,
+                           data_dir=config["data_dir"],
                            max_examples=config.get("max_train_examples"))
     if jax.process_index() == 0:
       run.write_label_mean(grid)
   return grid
 
 
-def open_test_split(subset: str, image_size: int, data_dir: str,
-                    manual_dir: str | None) -> Any:
-  return data.open_split(subset, "test", image_size=image_size, data_dir=data_dir,
-                         manual_dir=manual_dir)
-
-
 def evaluate_workdir(workdir: str, subset: str, *, data_dir: str, manual_dir: str | None = None,
                      batch_size: int | None = None, workers: int = 0,
                      progress: bool = False) -> dict[str, Any]:
-  """Evaluates a finished run on `subset`'s test split; writes eval/<subset>.{json,npz}."""
+  """The evaluate command: a finished run on `subset`'s test split; writes
+  eval/<subset>.{json,npz}. With `manual_dir`, builds the data it reads that is missing
+  first: the test subset, and the training subset where the run saved no training label
+  mean (imported weights)."""
   mesh = parallel.make_mesh()
   model, variables, config = load_trained(workdir, mesh)
-  batch = batch_size or eval_batch_size(config["batch_size"], mesh)
-  source = open_test_split(subset, model.image_size, data_dir, manual_dir)
   run = RunDir(workdir)
-  train_mean = train_label_mean(run, {**config, "data_dir": data_dir}, model.image_size,
-                                manual_dir)
+  if manual_dir is not None:
+    needed = [subset] if run.read_label_mean() is not None else [subset, config["subset"]]
+    for name in dict.fromkeys(needed):
+      data.build_if_missing(name, image_size=model.image_size, data_dir=data_dir,
+                            manual_dir=manual_dir)
+  batch = batch_size or eval_batch_size(config["batch_size"], mesh)
+  source = data.open_split(subset, "test", image_size=model.image_size, data_dir=data_dir)
+  train_mean = train_label_mean(run, {**config, "data_dir": data_dir}, model.image_size)
   result = evaluate(model, variables, source, batch, mesh, train_mean=train_mean,
                     workers=workers, progress=progress)
   return save_evaluation(result, run, subset, trained_on=config["subset"],

@@ -271,10 +271,11 @@ def enable_compilation_cache(path: Path) -> None:
 
 
 def _prepared(layout: Layout, subset: str, image_size: int) -> None:
-  """Builds a subset's records once, whichever process gets there first."""
+  """The sweep's data step before a cell opens a subset: builds its records once, whichever
+  process gets there first."""
   with layout.lock(f"data-{subset}-{image_size}").held():
-    data.prepare(subset, image_size=image_size, data_dir=str(layout.data_dir),
-                 manual_dir=str(layout.manual_dir))
+    data.build_if_missing(subset, image_size=image_size, data_dir=str(layout.data_dir),
+                          manual_dir=str(layout.manual_dir))
 
 
 def run_train_cell(spec: Spec, cell: TrainCell, layout: Layout,

@@ -230,7 +230,7 @@ def _setup(config: TrainConfig) -> _Setup:
   run = prepare_workdir(config)
   model = create_model(config.variant, config.preset, dtype=config.precision)
   sources = [data.open_split(config.subset, split, image_size=model.image_size,
-                             data_dir=config.data_dir, manual_dir=config.manual_dir)
+                             data_dir=config.data_dir)
              for split in ("train", "test")]
   num_train = data.num_train_examples(sources[0], config.max_train_examples)
   steps_per_epoch = data.steps_per_epoch(num_train, config.batch_size)
@@ -239,8 +239,7 @@ def _setup(config: TrainConfig) -> _Setup:
                      f"{config.batch_size}")
   total_steps = config.epochs * steps_per_epoch
   schedule = learning_rate_schedule(config, total_steps)
-  train_mean = evaluate.train_label_mean(run, dataclasses.asdict(config), model.image_size,
-                                         config.manual_dir)
+  train_mean = evaluate.train_label_mean(run, dataclasses.asdict(config), model.image_size)
   return _Setup(config, run, mesh, model, *sources, num_train, steps_per_epoch, total_steps,
                 schedule, make_optimizer(config, schedule), train_mean)
 

@@ -29,13 +29,19 @@ def main(argv: Sequence[str] | None = None) -> int:
   import jax  # after parsing: --help and flag errors answer without loading jax
 
   from tfds_cloudgripper.cli import quiet_tfds_notices
-  from vot_jax import parallel, train
+  from vot_jax import data, parallel, train
+  from vot_jax.models import create_model
   from vot_jax.rundir import WorkdirMismatchError
 
   quiet_tfds_notices()
   parallel.initialize_distributed()
   try:
-    result = train.train(config_lib.TrainConfig(**vars(args)))
+    config = config_lib.TrainConfig(**vars(args))
+    if config.manual_dir is not None:  # the command builds missing data; train() only opens it
+      image_size = create_model(config.variant, config.preset).image_size
+      data.build_if_missing(config.subset, image_size=image_size, data_dir=config.data_dir,
+                            manual_dir=config.manual_dir)
+    result = train.train(config)
   except (train.NonFiniteLossError, WorkdirMismatchError, ValueError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
