@@ -128,7 +128,8 @@ if len(losses) < 2:
 k = max(1, min(20, len(losses) // 4))
 first, last = statistics.mean(losses[:k]), statistics.mean(losses[-k:])
 result = json.loads((run / "result.json").read_text()) if (run / "result.json").exists() else {}
-rate = statistics.median(x["examples_per_sec"] for x in lines[1:]) if len(lines) > 1 else 0
+rates = [x["examples_per_sec"] for x in lines[1:] if "examples_per_sec" in x]  # not test-PE lines
+rate = statistics.median(rates) if rates else 0
 print(f"    {len(losses)} steps: mean loss of the first {k} {first:.1f}, of the last {k} "
       f"{last:.1f}: {'DESCENDS' if last < first else 'DOES NOT DESCEND'}; "
       f"median {rate:.1f} videos/s; test PE {result.get('pe', 'n/a')}")

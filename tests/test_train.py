@@ -45,9 +45,10 @@ def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(mini, tiny
   assert whole["steps"] == 8 and whole["devices"] == jax.device_count()
   assert whole["pe"] > 0 and whole["num_test_videos"] == 5
 
-  # The workdir: config, one metric line per step, event files, checkpoints, eval, result.
+  # The workdir: config, one metric line per step (and a test PE line after each epoch),
+  # event files, checkpoints, eval, result.
   lines = [json.loads(x) for x in (w / "metrics.jsonl").read_text().splitlines()]
-  assert [x["step"] for x in lines] == list(range(1, 9))
+  assert [x["step"] for x in lines if "loss" in x] == list(range(1, 9))
   assert {"loss", "learning_rate", "examples_per_sec", "wall_time"} <= set(lines[0])
   assert list((w / "tensorboard").glob("events.out.tfevents.*"))
   assert sorted(int(p.name) for p in (w / "checkpoints").iterdir() if p.name.isdigit()) == [4, 6, 8]
@@ -69,8 +70,9 @@ def test_kill_at_any_moment_then_rerun_ends_like_an_uninterrupted_run(mini, tiny
   resumed = mini.train_result(cut)
   assert resumed["params_sha256"] == whole["params_sha256"]
   assert resumed["pe"] == whole["pe"]
-  steps = [json.loads(x)["step"] for x in (cut / "metrics.jsonl").read_text().splitlines()]
-  assert steps == list(range(1, 9))  # nothing lost, nothing logged twice
+  kinds = lambda path: [(r["step"], "loss" in r) for r in map(  # noqa: E731
+      json.loads, (path / "metrics.jsonl").read_text().splitlines())]
+  assert kinds(cut) == kinds(w)  # nothing lost, nothing logged twice
 
   # The finished run again: nothing to do, same result. Another run here: refused.
   args = train_cli.build_parser().parse_args(mini.train_args(cut)[3:])
