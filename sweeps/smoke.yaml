@@ -24,6 +24,7 @@ training:
   precision: float32
   seed: 0
   checkpoint_every: 50
+  eval_every: 1  # a test PE after every epoch: the report's learning curves
 experiments:
   train:
     - name: scratch

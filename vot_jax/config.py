@@ -76,8 +76,8 @@ class TrainConfig:
   lr: float | None = _setting(None, "learning rate (None: the paper's, " + ", ".join(
       f"{lr:g} for {v}" for v, lr in DEFAULT_LR.items()) + ")", above=0)
   schedule: str = _setting("constant", "learning-rate schedule after the warm-up",
-                           choices=SCHEDULES)
-  warmup_steps: int = _setting(0, "linear warm-up from 0", minimum=0)
+                           choices=SCHEDULES, sweep=True)
+  warmup_steps: int = _setting(0, "linear warm-up from 0", minimum=0, sweep=True)
   weight_decay: float = _setting(0.0, "> 0 selects AdamW (decoupled)", minimum=0)
   grad_clip: float | None = _setting(None, "clip gradients' global norm", above=0)
   precision: str = _setting("float32", "compute dtype; parameters and optimizer state stay "
