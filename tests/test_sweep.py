@@ -257,3 +257,135 @@ def test_two_processes_share_a_sweep_without_running_a_cell_twice(shared):
     assert len(json.loads(path.read_text())["runs"]) == 1, path  # trained by one process
   records = _records(workdir)
   assert len(records) == 5 and len({r["eval_id"] for r in records}) == 5
+
+
+# --------------------------------------------------------------------------
+# Cell identities: an edited spec recomputes what changed; a moved workdir nothing.
+
+# Two groups from scratch and a fine-tune of one of them, on SPEC's recordings.
+SPEC2 = {
+  **SPEC,
+  "name": "mini2",
+  "experiments": {
+    "train": [
+      {"name": "scratch", "subsets": ["ball_single"]},
+      {"name": "other", "subsets": ["ball_double"]},
+      {
+        "name": "finetune",
+        "from": "scratch",
+        "epochs": 2,
+        "subsets": {"ball_single": "ball_quintuple"},
+        "sizes": {"default": [4]},
+      },
+    ],
+    "eval": [
+      {"train": "scratch", "self": True, "pairs": [["ball_single", "ball_quintuple"]]},
+      {"train": "other", "self": True},
+      {"train": "finetune", "self": True},
+    ],
+  },
+}
+TUNED = "maxvit/finetune/ball_quintuple_n4"
+
+
+@pytest.fixture(scope="module")
+def finished2(shared):
+  """(spec path, workdir) of a finished SPEC2 sweep; tests copy the workdir."""
+  spec_path = _write_spec(shared["base"] / "two", experiments=SPEC2["experiments"], name="mini2")
+  workdir = shared["base"] / "two" / "run"
+  result = _sweep(shared, spec_path, workdir)
+  assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+  assert len(_records(workdir)) == 4
+  return spec_path, workdir
+
+
+def _cell_files(workdir: Path) -> dict[str, str]:
+  """Each cell's metric lines (their wall times say when each step ran) and result."""
+  return {str(p.relative_to(workdir)): p.read_text() for pattern in ("metrics.jsonl", "result.json")
+          for p in (workdir / "cells").rglob(pattern)}
+
+
+def _by_cell(files: dict[str, str], cell: str) -> dict[str, str]:
+  return {k: v for k, v in files.items() if k.startswith(f"cells/{cell}/")}
+
+
+def test_an_edited_setting_recomputes_its_cells_and_keeps_the_rest(shared, finished2, tmp_path):
+  spec_path, original = finished2
+  workdir = tmp_path / "run"
+  shutil.copytree(original, workdir)
+  before, records_before = _cell_files(workdir), {r["eval_id"]: r for r in _records(workdir)}
+  raw = yaml.safe_load(spec_path.read_text())
+  raw["experiments"]["train"][0]["epochs"] = 2  # scratch: 1 -> 2 epochs
+  edited = tmp_path / "spec.yaml"
+  edited.write_text(yaml.safe_dump(raw))
+
+  rerun = _sweep(shared, edited, workdir)
+  assert rerun.returncode == 0, rerun.stdout[-3000:] + rerun.stderr[-3000:]
+  assert ("cell maxvit/scratch/ball_single: the spec changed what it computes (epochs: 1 -> 2)"
+          in rerun.stdout + rerun.stderr)
+  after = _cell_files(workdir)
+  # Kept: the other group's cell and its evaluation, byte for byte.
+  assert _by_cell(after, "maxvit/other") == _by_cell(before, "maxvit/other") != {}
+  records = {r["eval_id"]: r for r in _records(workdir)}
+  other = "maxvit/other/ball_double/on/ball_double"
+  assert records[other] == records_before[other]
+  # Recomputed: the edited cell and the fine-tune that starts from it, and their evaluations.
+  for cell in ("maxvit/scratch/ball_single", TUNED):
+    assert _by_cell(after, cell) != _by_cell(before, cell), cell
+  scratch = records["maxvit/scratch/ball_single/on/ball_single"]
+  assert scratch["steps"] == 4 and records_before[scratch["eval_id"]]["steps"] == 2
+  tuned = records[f"{TUNED}/on/ball_quintuple"]
+  assert tuned["params_sha256"] != records_before[tuned["eval_id"]]["params_sha256"]
+  # results.jsonl and the report hold only what the spec says now.
+  assert sorted(records) == sorted(records_before)
+  assert all(r["train_key"] != records_before[r["eval_id"]]["train_key"]
+             for r in records.values() if r["eval_id"] != other)
+  assert f"| {scratch['pe']:.0f}/-- |" in (workdir / "report.md").read_text()
+
+  # Back to the spec as it was: the cells it names now are recomputed, never the edited ones
+  # reported under it.
+  back = _sweep(shared, spec_path, workdir, "--report-only")
+  assert back.returncode == 0, back.stderr[-3000:]
+  assert {r["eval_id"] for r in _records(workdir)} == {other}
+
+
+def test_a_moved_finished_sweep_computes_nothing(shared, finished2, tmp_path):
+  spec_path, original = finished2
+  shutil.copytree(original, tmp_path / "old")
+  before, evals = _cell_files(tmp_path / "old"), _eval_files(tmp_path / "old")
+  moved = tmp_path / "elsewhere" / "new"
+  moved.parent.mkdir()
+  os.rename(tmp_path / "old", moved)
+  rerun = _sweep(shared, spec_path, moved)
+  assert rerun.returncode == 0, rerun.stdout[-3000:] + rerun.stderr[-3000:]
+  assert _cell_files(moved) == before and _eval_files(moved) == evals
+  assert len(_records(moved)) == 4
+  assert (moved / "plots" / "predictions_maxvit_ball_single.png").is_file()
+
+
+def test_a_moved_started_fine_tune_resumes(shared, finished2, tmp_path):
+  spec_path, original = finished2
+  shutil.copytree(original, tmp_path / "old")
+  whole = {r["eval_id"]: r for r in _records(tmp_path / "old")}
+  # The fine-tune as a kill right after its first checkpoint leaves it: no result, no
+  # final variables, no later checkpoint, no evaluation record.
+  cell = tmp_path / "old" / "cells" / TUNED
+  for path in (cell / "result.json", tmp_path / "old" / "evals" / f"{TUNED}/on/ball_quintuple.json"):
+    path.unlink()
+  shutil.rmtree(cell / "variables")
+  shutil.rmtree(cell / "checkpoints" / "2")
+  first_step = (cell / "metrics.jsonl").read_text().splitlines()[0]
+  others = {k: v for k, v in _cell_files(tmp_path / "old").items() if TUNED not in k}
+  moved = tmp_path / "new"
+  os.rename(tmp_path / "old", moved)
+
+  rerun = _sweep(shared, spec_path, moved)
+  assert rerun.returncode == 0, rerun.stdout[-3000:] + rerun.stderr[-3000:]
+  assert "computing it again" not in rerun.stdout + rerun.stderr
+  cell = moved / "cells" / TUNED
+  # Resumed at step 2, not restarted: step 1's line (its wall time) is the one from before.
+  lines = (cell / "metrics.jsonl").read_text().splitlines()
+  assert lines[0] == first_step and [json.loads(x)["step"] for x in lines] == [1, 2]
+  tuned = {r["eval_id"]: r for r in _records(moved)}[f"{TUNED}/on/ball_quintuple"]
+  assert tuned["params_sha256"] == whole[tuned["eval_id"]]["params_sha256"]
+  assert {k: v for k, v in _cell_files(moved).items() if TUNED not in k} == others

@@ -219,6 +219,13 @@ def _builder(subset: str, image_size: int, data_dir: str) -> tfds.core.DatasetBu
                        data_dir=os.fspath(data_dir), file_format="array_record")
 
 
+def records_name(subset: str, *, image_size: int, data_dir: str) -> str:
+  """What prepared records `subset` at `image_size` are: the builder, its config's name
+  (which carries the config's settings, the folder map among them) and version."""
+  builder = _builder(subset, image_size, data_dir)
+  return f"{builder.name}/{builder.builder_config.name}:{builder.version}"
+
+
 class NotPreparedError(FileNotFoundError):
   """A sub-dataset the pipeline was asked to open is not prepared in the data dir."""
 

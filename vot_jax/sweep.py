@@ -16,6 +16,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -28,8 +29,7 @@ import jax
 
 from tfds_cloudgripper.cli import quiet_tfds_notices
 from tfds_cloudgripper.progress import Progress
-from vot_jax import data, evaluate, fsutil, parallel, report
-from vot_jax.config import TrainConfig
+from vot_jax import cells, data, evaluate, fsutil, parallel, report
 from vot_jax.models import create_model
 from vot_jax.programs import ProgramCache
 from vot_jax.rundir import RunDir
@@ -60,6 +60,10 @@ class Layout:
     """A train cell's run directory (`rundir.RunDir`); `cell` or its id."""
     return self.workdir / "cells" / (cell if isinstance(cell, str) else cell.id)
 
+  def identity_file(self, cell: TrainCell | str) -> Path:
+    """The identity (`vot_jax.cells`) the cell's run directory was made for."""
+    return self.cell_dir(cell) / "sweep_cell.json"
+
   def eval_file(self, cell: EvalCell) -> Path:
     return self.workdir / "evals" / f"{cell.id}.json"
 
@@ -68,6 +72,58 @@ class Layout:
 
   def lock(self, name: str) -> fsutil.FileLock:
     return fsutil.FileLock(self.workdir / "locks" / f"{name.replace('/', '__')}.lock")
+
+
+@dataclasses.dataclass(frozen=True)
+class Identities:
+  """The identity (`vot_jax.cells`) of every cell of a spec's plan, and what in a
+  workdir matches them: only a matching cell or evaluation is reused or reported."""
+
+  train: dict[str, dict]  # train cell id -> identity
+  evals: dict[str, dict]  # eval id -> identity
+
+  @classmethod
+  def of(cls, spec: Spec, p: Plan, layout: Layout) -> Identities:
+    derived = _derived(spec, layout)
+    train = cells.train_identities(spec, p, derived)
+    variant = {c.id: c.variant for c in p.train}
+    evals = {e.id: cells.eval_identity(cells.key(train[e.train]), variant[e.train], e.test,
+                                       derived) for e in p.evals}
+    return cls(train, evals)
+
+  def train_key(self, cell_id: str) -> str:
+    return cells.key(self.train[cell_id])
+
+  def eval_key(self, eval_id: str) -> str:
+    return cells.key(self.evals[eval_id])
+
+  def cell_done(self, layout: Layout, cell_id: str) -> bool:
+    """Trained to the end under this identity."""
+    saved = fsutil.read_json(layout.identity_file(cell_id))
+    return (RunDir(layout.cell_dir(cell_id)).finished() and saved is not None
+            and saved.get("key") == self.train_key(cell_id))
+
+  def finished_eval(self, layout: Layout, cell: EvalCell) -> dict | None:
+    """The evaluation's record, if one was made for this identity."""
+    record = fsutil.read_json(layout.eval_file(cell))
+    return record if record is not None and record.get("eval_key") == self.eval_key(cell.id) else None
+
+
+def _derived(spec: Spec, layout: Layout) -> cells.Derived:
+  """What the code derives for a cell (`cells.Derived`): the model's hyperparameters (so
+  an edited preset is a new cell) and the name of the records it reads."""
+  memo: dict[tuple[str, str], dict] = {}
+
+  def derived(variant: str, subset: str) -> dict:
+    if (variant, subset) not in memo:
+      model = create_model(variant, spec.preset, dtype=spec.training["precision"])
+      settings = {f.name: repr(getattr(model, f.name)) for f in dataclasses.fields(model)
+                  if f.name not in ("parent", "name")}
+      memo[variant, subset] = {"model": settings, "records": data.records_name(
+          subset, image_size=model.image_size, data_dir=str(layout.data_dir))}
+    return memo[variant, subset]
+
+  return derived
 
 
 def git_commit() -> str:
@@ -111,9 +167,9 @@ def estimate_flops(spec: Spec, p: Plan) -> dict[str, float]:
   return costs
 
 
-def format_plan(spec: Spec, p: Plan, layout: Layout, costs: dict[str, float] | None,
-                assume_tflops: float) -> str:
-  done = {e.id for e in p.evals if layout.eval_file(e).exists()}
+def format_plan(spec: Spec, p: Plan, layout: Layout, ids: Identities,
+                costs: dict[str, float] | None, assume_tflops: float) -> str:
+  done = {e.id for e in p.evals if ids.finished_eval(layout, e) is not None}
   lines = [f"sweep {spec.name}: {len(p.train)} train cells, {len(p.evals)} evaluations "
            f"({len(done)} done), workdir {layout.workdir}",
            f"data: {'simulated' if spec.simulated else 'real'} recordings in {layout.manual_dir}"]
@@ -191,12 +247,13 @@ def prepare_raw(spec: Spec, layout: Layout) -> None:
     fsutil.atomic_write_json(marker, dataclasses.asdict(sim))
 
 
-def rebuild_results(p: Plan, layout: Layout) -> list[dict]:
-  """results.jsonl from every finished evaluation of the whole spec `p`, in
-  plan order. Under a lock: two processes rebuilding at once could otherwise
-  each write a file missing the other's newest result."""
+def rebuild_results(p: Plan, layout: Layout, ids: Identities) -> list[dict]:
+  """results.jsonl from every finished evaluation of the whole spec `p` as it stands
+  (a record made under other settings is left out), in plan order. Under a lock: two
+  processes rebuilding at once could otherwise each write a file missing the other's
+  newest result."""
   with layout.lock("results").held():
-    records = [r for e in p.evals if (r := fsutil.read_json(layout.eval_file(e))) is not None]
+    records = [r for e in p.evals if (r := ids.finished_eval(layout, e)) is not None]
     fsutil.atomic_write_text(layout.workdir / "results.jsonl",
                              "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
   return records
@@ -278,9 +335,28 @@ def _prepared(layout: Layout, subset: str, image_size: int) -> None:
                           manual_dir=str(layout.manual_dir))
 
 
+def claim_cell(layout: Layout, cell: TrainCell, identity: dict) -> str | None:
+  """Makes the cell's run directory one for `identity`. One made under other settings
+  (or by a sweep that recorded none) is deleted, with its evaluations' reuse gone with
+  it (their records name the old identity); returns a line saying what changed."""
+  cell_dir, path = layout.cell_dir(cell), layout.identity_file(cell)
+  saved = fsutil.read_json(path)
+  if saved is not None and saved.get("key") == cells.key(identity):
+    return None
+  message = None
+  if RunDir(cell_dir).holds_a_run():
+    why = (cells.differences(saved.get("identity", {}), identity) if saved is not None
+           else "it records no settings (made by an older vot_jax)")
+    message = f"cell {cell.id}: the spec changed what it computes ({why}); computing it again"
+  if cell_dir.exists():
+    shutil.rmtree(cell_dir)
+  fsutil.atomic_write_json(path, {"key": cells.key(identity), "identity": identity})
+  return message
+
+
 def run_train_cell(spec: Spec, cell: TrainCell, layout: Layout,
                    programs: ProgramCache) -> float:
-  """Trains (or resumes, or finds finished) one cell; returns its train seconds."""
+  """Trains (or resumes, or finds finished) one claimed cell; returns its train seconds."""
   cell_dir = layout.cell_dir(cell)
   timing_file = cell_dir / "sweep_timing.json"
   timing = fsutil.read_json(timing_file) or {"runs": []}
@@ -288,12 +364,10 @@ def run_train_cell(spec: Spec, cell: TrainCell, layout: Layout,
     return sum(run["seconds"] for run in timing["runs"])
   model = create_model(cell.variant, spec.preset)
   _prepared(layout, cell.subset, model.image_size)
-  config = TrainConfig(**{
-      **spec.training, "workdir": str(cell_dir), "variant": cell.variant,
-      "preset": spec.preset, "subset": cell.subset, "data_dir": str(layout.data_dir),
-      "manual_dir": str(layout.manual_dir), "epochs": cell.epochs, "lr": cell.lr,
-      "max_train_examples": cell.max_train_examples,
-      "init_from": str(layout.cell_dir(cell.source)) if cell.source else None})
+  config = cells.train_config(
+      spec, cell, workdir=str(cell_dir), data_dir=str(layout.data_dir),
+      manual_dir=str(layout.manual_dir),
+      init_from=str(layout.cell_dir(cell.source)) if cell.source else None)
   start = time.time()
   train(config, programs)
   # One entry per process that trained this cell; interrupted runs left none.
@@ -304,7 +378,7 @@ def run_train_cell(spec: Spec, cell: TrainCell, layout: Layout,
 
 
 def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layout: Layout,
-                   train_seconds: float, commit: str, progress: Progress,
+                   ids: Identities, train_seconds: float, commit: str, progress: Progress,
                    programs: ProgramCache) -> None:
   """Every pending evaluation of one trained cell, its checkpoint loaded once."""
   if not evals:
@@ -335,6 +409,8 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
         "pe_train_mean": saved["pe_train_mean"], "skill": saved["skill"],
         "num_test_videos": saved["num_videos"],
         "train_cell": cell.id, "eval_id": e.id,
+        # What the result is of (vot_jax.cells): a record of other settings is never reused.
+        "train_key": ids.train_key(cell.id), "eval_key": ids.eval_key(e.id),
         # Relative to the sweep's workdir, so the whole tree can be moved.
         "checkpoint": str(run.variables_dir.relative_to(layout.workdir)),
         "predictions": str(run.eval_file(e.test, ".npz").relative_to(layout.workdir)),
@@ -357,9 +433,10 @@ def run(spec: Spec, p: Plan, layout: Layout, full: Plan, *, retry_failed: bool =
   commit = git_commit()
   programs = ProgramCache()  # every cell of one model shares its compiled step
   prepare_raw(spec, layout)
+  ids = Identities.of(spec, full, layout)
   total = len(p.train) + len(p.evals)
-  done = sum(layout.eval_file(e).exists() for e in p.evals)
-  done += sum(RunDir(layout.cell_dir(c)).finished() for c in p.train)
+  done = sum(ids.finished_eval(layout, e) is not None for e in p.evals)
+  done += sum(ids.cell_done(layout, c.id) for c in p.train)
   progress = Progress(total, initial=done, desc=f"sweep {spec.name}", unit="cell")
   failed: set[str] = set()
   pending = list(p.train)
@@ -370,10 +447,10 @@ def run(spec: Spec, p: Plan, layout: Layout, full: Plan, *, retry_failed: bool =
         failed.add(cell.id)
         _record_failure(layout, cell.id, f"skipped: its source cell {cell.source} failed")
         continue
-      evals = [e for e in p.evals_of(cell.id) if not layout.eval_file(e).exists()]
-      if RunDir(layout.cell_dir(cell)).finished() and not evals:
+      evals = [e for e in p.evals_of(cell.id) if ids.finished_eval(layout, e) is None]
+      if ids.cell_done(layout, cell.id) and not evals:
         continue
-      if cell.source and not RunDir(layout.cell_dir(cell.source)).finished():
+      if cell.source and not ids.cell_done(layout, cell.source):
         deferred.append(cell)  # its source runs in another process right now
         continue
       lock = layout.lock(cell.id)
@@ -384,11 +461,13 @@ def run(spec: Spec, p: Plan, layout: Layout, full: Plan, *, retry_failed: bool =
         if not retry_failed and layout.failed_file(cell.id).exists():
           failed.add(cell.id)
           continue
+        if message := claim_cell(layout, cell, ids.train[cell.id]):
+          progress.write(message)
         finished = RunDir(layout.cell_dir(cell)).finished()
         seconds = run_train_cell(spec, cell, layout, programs)
         if not finished:
           progress.update(1, cell.id)
-        run_eval_cells(spec, cell, evals, layout, seconds, commit, progress, programs)
+        run_eval_cells(spec, cell, evals, layout, ids, seconds, commit, progress, programs)
         layout.failed_file(cell.id).unlink(missing_ok=True)
       except Exception as e:  # one failed cell must not stop the sweep
         failed.add(cell.id)
@@ -396,12 +475,12 @@ def run(spec: Spec, p: Plan, layout: Layout, full: Plan, *, retry_failed: bool =
         progress.write(f"cell {cell.id} FAILED: {type(e).__name__}: {e}")
       finally:
         lock.release()
-      rebuild_results(full, layout)
+      rebuild_results(full, layout, ids)
     if deferred and len(deferred) == len(pending):
       time.sleep(5)  # every remaining cell is held by another process
     pending = deferred
   progress.close()
-  write_report(spec, layout, rebuild_results(full, layout))
+  write_report(spec, layout, rebuild_results(full, layout, ids))
   return len(failed)
 
 
@@ -473,10 +552,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
   if args.dry_run:
     costs = estimate_flops(spec, p)
-    print(format_plan(spec, p, layout, costs, args.assume_tflops))
+    print(format_plan(spec, p, layout, Identities.of(spec, full, layout), costs,
+                      args.assume_tflops))
     return 0
   if args.report_only:
-    records = rebuild_results(full, layout)
+    records = rebuild_results(full, layout, Identities.of(spec, full, layout))
     print(f"wrote {write_report(spec, layout, records)} from {len(records)} evaluations")
     return 0
   workdir.mkdir(parents=True, exist_ok=True)
