@@ -7,6 +7,10 @@ what is derived from them: `results.jsonl`, `report.md` and `plots/`. Every
 file is written atomically and every cell runs under a lock, so several
 processes (one machine, or a SLURM array on a shared filesystem) never run a
 cell twice, and a killed sweep loses nothing finished: rerun the same command.
+Each cell and record carries its identity (`vot_jax.cells`): after an edit of
+the spec only the cells it changed are computed again, and only records that
+match the spec are reported. Nothing stored holds an absolute path, so a
+workdir can be moved.
 """
 
 from __future__ import annotations
