@@ -1,8 +1,6 @@
 """The cloudgripper_push builder: registration, configs, both file formats, bad input."""
 
-import ctypes
 import json
-import math
 import os
 import re
 import shutil
@@ -23,7 +21,7 @@ import tensorflow_datasets as tfds
 import tfds_cloudgripper
 from tfds_cloudgripper import build as build_lib
 from tfds_cloudgripper import layout, tracking
-from tfds_cloudgripper.cloudgripper_push import Builder, BuildError, CloudgripperPushConfig, decode
+from tfds_cloudgripper.cloudgripper_push import Builder, BuildError, CloudgripperPushConfig
 from tfds_cloudgripper.labels import occupancy_grid, read_position_file
 from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import SUBSET_NAMES, get_subset
@@ -449,7 +447,7 @@ def _decode_workers(parent: int) -> list[int]:
       cmdline = (stat.parent / "cmdline").read_bytes()
     except (OSError, IndexError, ValueError):
       continue  # it ended while we looked
-    if ppid == parent and b"decode import serve" in cmdline:
+    if ppid == parent and b"workers import serve" in cmdline:
       pids.append(int(stat.parent.name))
   return sorted(pids)
 
@@ -482,29 +480,6 @@ def test_a_killed_worker_fails_the_build_within_seconds_naming_the_recording(raw
   assert late < 5, f"the build failed {late:.1f} s after the kill"
   assert not _decode_workers(os.getpid())  # the other worker is gone too
   assert not (tmp_path / "cloudgripper_push/ball_single_test/1.0.0").exists()
-
-
-@pytest.mark.parametrize("fn,job,cause", [
-    (os._exit, 3, "exited with status 3"),
-    (ctypes.string_at, 0, "was killed by SIGSEGV"),  # reads address 0: a crash in C code
-    (time.sleep, 60, "was stopped: no result after 2 s"),
-])
-def test_decode_pool_names_the_job_of_a_worker_that_dies_or_stalls(fn, job, cause):
-  start = time.monotonic()
-  with decode.DecodePool(2, job_timeout_s=2 if fn is time.sleep else 60) as pool:
-    results = pool.imap(fn, [job])
-    with pytest.raises(decode.WorkerDied, match=rf"decode worker pid \d+ {cause}") as err:
-      next(results)
-  assert err.value.job == job
-  assert time.monotonic() - start < 15  # worker start-up included
-
-
-def test_decode_pool_yields_in_order_whatever_finishes_first():
-  with decode.DecodePool(2) as pool:
-    assert list(pool.imap(math.sqrt, [16.0, 1.0, 4.0, 9.0, 0.0])) == [4.0, 1.0, 2.0, 3.0, 0.0]
-    assert list(pool.imap(math.sqrt, [])) == []
-    pids = pool.pids
-  assert len(pids) == 2 and not any(Path(f"/proc/{p}").exists() for p in pids)
 
 
 class CloudgripperPushDummyDataTest(tfds.testing.DatasetBuilderTestCase):

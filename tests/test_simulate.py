@@ -1,6 +1,10 @@
 """The simulator writes the released layout, deterministically, with physics that differ by subset."""
 
+import os
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -178,3 +182,37 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
     simulate.main(["--out", str(tmp_path), "--train", "1", "--test", "0", "--top-size", "big"])
   with pytest.raises(ValueError, match="even integers"):
     simulate.simulate_dataset(tmp_path, SUBS, 1, 0, 0, top_size=(127, 72))
+
+
+_PLAIN_SCRIPT = """
+from tfds_cloudgripper.simulate import simulate_dataset
+from tfds_cloudgripper.subsets import get_subset
+
+paths = simulate_dataset("raw", [get_subset("ball_single")], 3, 1, seed=0, top_size=(64, 36),
+                         bottom_size=(80, 60), workers=2, progress=False)
+print(len(paths))
+"""
+
+
+@pytest.mark.parametrize("how", ["plain script", "python -m"])
+def test_worker_processes_from_a_plain_script_and_the_cli(how, tmp_path):
+  # No `if __name__ == "__main__":` guard: spawned workers used to re-run the script
+  # (BrokenProcessPool); the CLI run with -m hands its workers functions of __main__.
+  (tmp_path / "sim.py").write_text(_PLAIN_SCRIPT)
+  argv = ([sys.executable, "sim.py"] if how == "plain script" else
+          [sys.executable, "-m", "tfds_cloudgripper.simulate", "--out", "raw", "--subsets",
+           "ball_single", "--train", "3", "--test", "1", "--seed", "0", "--top-size", "64x36",
+           "--bottom-size", "80x60", "--workers", "2", "--quiet"])
+  env = {**os.environ, "PYTHONPATH": str(Path(simulate.__file__).parents[1])}
+  proc = subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  if how == "plain script":
+    assert proc.stdout.strip() == "4"
+  else:
+    assert "wrote 4 recordings" in proc.stdout
+  # The same recordings as one process writes.
+  one = tmp_path / "one"
+  simulate.simulate_dataset(one, [SUBSETS["ball_single"]], 3, 1, seed=0, top_size=(64, 36),
+                            bottom_size=(80, 60), progress=False)
+  for path in sorted(one.rglob("*.txt")):
+    assert (tmp_path / "raw" / path.relative_to(one)).read_text() == path.read_text()

@@ -19,9 +19,7 @@ written last) and writes the rest.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import dataclasses
-import multiprocessing
 import os
 import sys
 import zlib
@@ -35,6 +33,7 @@ from tfds_cloudgripper import tracking
 from tfds_cloudgripper.progress import Progress
 from tfds_cloudgripper.sim import physics, render
 from tfds_cloudgripper.subsets import SUBSETS, Subset, parse_subsets
+from tfds_cloudgripper.workers import WorkerDied, WorkerPool
 
 SESSION = "20231201"
 RECORDINGS_PER_ROBOT = 1000  # a new robot folder past this many recordings of one subset
@@ -143,10 +142,6 @@ def write_recording(job: Job, seed: int, top_size: tuple[int, int],
   return job.top
 
 
-def _worker_init() -> None:
-  cv2.setNumThreads(1)  # one core per worker
-
-
 def _run(args) -> Path:
   return write_recording(*args)
 
@@ -171,13 +166,15 @@ def simulate_dataset(out_dir: str | Path, subsets: Sequence[Subset], n_train: in
       paths.append(_run(task))
       bar.update()
   else:
-    # spawn, not fork: the parent may hold threads (JAX, TensorFlow) that fork would break.
-    with concurrent.futures.ProcessPoolExecutor(
-        workers, mp_context=multiprocessing.get_context("spawn"),
-        initializer=_worker_init) as pool:
-      for path in pool.map(_run, tasks, chunksize=1):
-        paths.append(path)
-        bar.update()
+    # The builder's pool: its workers never import __main__, so an unguarded script works,
+    # and a worker that dies fails the call at once, naming its recording.
+    with WorkerPool(workers, what="simulation worker") as pool:
+      try:
+        for path in pool.imap(_run, tasks):
+          paths.append(path)
+          bar.update()
+      except WorkerDied as e:
+        raise RuntimeError(f"simulating {e.job[0].top} failed: {e}") from e
   bar.close()
   return paths
 
@@ -262,4 +259,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  # Through the module's own name: worker processes, which never import __main__, find
+  # the functions and classes it hands them there.
+  from tfds_cloudgripper import simulate
+
+  sys.exit(simulate.main())

@@ -15,7 +15,7 @@ Memory stays flat in the number of recordings:
   frames to files under the incomplete dataset directory and examples name
   them (tfds.features.Image reads a path when it encodes); only file names and
   the small arrays stay in memory. A shard's files are deleted once it is written.
-* At most 2 x workers decoded recordings are in flight (decode.DecodePool, whose
+* At most 2 x workers decoded recordings are in flight (workers.WorkerPool, whose
   worker processes never import the caller's __main__: plain scripts work).
 
 This module must not use `os` or `open` (DatasetBuilderTestCase forbids them
@@ -40,6 +40,7 @@ from absl import logging
 from etils import epath
 
 from tfds_cloudgripper import layout, tracking
+from tfds_cloudgripper import workers as workers_lib
 from tfds_cloudgripper.cloudgripper_push import decode
 from tfds_cloudgripper.cloudgripper_push.features import frames_feature
 from tfds_cloudgripper.labels import GRID_HW
@@ -271,7 +272,7 @@ class Builder(tfds.core.ShardBasedBuilder):
     workers = min(self._num_workers or multiprocessing.cpu_count(),
                   sum(log.found.values()))
     try:
-      with decode.DecodePool(workers) as pool:
+      with workers_lib.WorkerPool(workers, what="decode worker") as pool:
         self._shards = _plan_shards(by_split, cfg, pool, frames_root, log)
         super()._download_and_prepare(dl_manager, download_config)
     finally:
@@ -311,7 +312,7 @@ def _recordings_by_split(manual_dir: Path, cfg: CloudgripperPushConfig
 
 
 def _plan_shards(by_split: dict[str, list[layout.Recording]], cfg: CloudgripperPushConfig,
-                 pool: decode.DecodePool, frames_root: epath.Path, log: _BuildLog
+                 pool: workers_lib.WorkerPool, frames_root: epath.Path, log: _BuildLog
                  ) -> dict[str, list[Any]]:
   """Per split, one example generator per `recordings_per_shard` recordings, in the raw
   tree's order; each spills its frames under its own directory of `frames_root`."""
@@ -325,7 +326,7 @@ def _plan_shards(by_split: dict[str, list[layout.Recording]], cfg: CloudgripperP
 
 
 def _generate_shard(recordings: list[layout.Recording], spec: decode.DecodeSpec,
-                    pool: decode.DecodePool, shard_dir: epath.Path, log: _BuildLog,
+                    pool: workers_lib.WorkerPool, shard_dir: epath.Path, log: _BuildLog,
                     config_name: str) -> Iterator[tuple[str, dict[str, Any]]]:
   shard_dir.mkdir(parents=True)
   jobs = [(r, spec, str(shard_dir / f"{i:05d}")) for i, r in enumerate(recordings)]
@@ -333,7 +334,7 @@ def _generate_shard(recordings: list[layout.Recording], spec: decode.DecodeSpec,
   for rec in recordings:
     try:
       example, skip = next(outcomes)
-    except decode.WorkerDied as e:
+    except workers_lib.WorkerDied as e:
       # Not a bad recording to skip: the process died (killed, out of memory, a crash in
       # OpenCV), and whatever killed it may kill the next one too.
       raise BuildError(f"cloudgripper_push/{config_name}: decoding "
