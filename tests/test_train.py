@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -98,6 +99,108 @@ def test_learning_curve_is_logged_every_eval_every_epochs_beside_its_baseline(ti
   assert [e.step for e in events.Scalars("loss")] == list(range(1, 9))
 
 
+# python -c _KILLED MOMENT K ARGS...: `python -m vot_jax.train ARGS`, SIGKILLed by itself in
+# this process's K-th training step (dispatched, still computing), while its K-th checkpoint
+# is being written (its tmp dir exists), or when its K-th evaluation batch is due.
+_KILLED = textwrap.dedent("""
+    import os, signal, sys, threading, time
+    from pathlib import Path
+    from vot_jax import checkpoint, data, train, train_cli
+
+    moment, k, args = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+    calls = {"n": 0}
+
+    def die():
+      os.kill(os.getpid(), signal.SIGKILL)
+
+    def kth():
+      calls["n"] += 1
+      return calls["n"] == k
+
+    if moment == "step":
+      jit_train_step = train.jit_train_step
+
+      def patched(*a, **kw):
+        step = jit_train_step(*a, **kw)
+
+        def killing(state, batch):
+          out = step(state, batch)  # dispatched: the devices compute it now
+          if kth():
+            die()
+          return out
+        return killing
+      train.jit_train_step = patched
+    elif moment == "checkpoint":
+      save = checkpoint.save
+
+      def patched(mgr, state, data_state):
+        if kth():
+          directory = Path(mgr.directory)
+          def watch():  # kill as soon as orbax's tmp dir of this save appears
+            while not any("tmp" in p.name for p in directory.iterdir()):
+              time.sleep(0.0005)
+            die()
+          threading.Thread(target=watch, daemon=True).start()
+        save(mgr, state, data_state)
+      checkpoint.save = patched
+    else:
+      eval_batches = data.eval_batches
+
+      def patched(*a, **kw):
+        batches = eval_batches(*a, **kw)
+        def killing():
+          try:
+            for batch in batches:
+              if kth():
+                die()
+              yield batch
+          finally:
+            batches.close()
+        return killing()
+      data.eval_batches = patched
+    sys.exit(train_cli.main(args))
+""")
+
+
+@pytest.fixture(scope="module")
+def maxvit_run(mini, tmp_path_factory) -> tuple[Path, dict]:
+  """(workdir, result) of an uninterrupted TINY_RUN of tiny MaxViT (dropout, BatchNorm)."""
+  workdir = tmp_path_factory.mktemp("maxvit_run")
+  return workdir, mini.train_result(workdir, "--model", "maxvit")
+
+
+def test_maxvit_killed_in_a_step_a_checkpoint_write_and_evaluation_ends_bit_identical(
+    mini, maxvit_run, tmp_path):
+  _, whole = maxvit_run
+  assert whole["steps"] == 8  # checkpoints at 2, 4, 6, 8 (every 2 steps, each epoch end)
+  rng = random.Random(11)
+  w = tmp_path / "cut"
+  args = mini.train_args(w, "--model", "maxvit")[3:]
+  kills = []
+  for moment in ("step", "checkpoint", "evaluation"):
+    # Where each kill lands, drawn among what this run has left to do after the checkpoint it
+    # resumes from: a step (the first run: 1..7), a checkpoint (every 2 steps up to 8), a
+    # batch of an evaluation (the learning-curve point after epoch 1, if still ahead, and the
+    # final one: 5 test videos in 2 batches each).
+    start = max((int(p.name) for p in (w / "checkpoints").glob("[0-9]*")), default=0)
+    left = {"step": 8 - start - 1, "checkpoint": (8 - start) // 2,
+            "evaluation": 2 * (2 if start < 4 else 1)}[moment]
+    kills.append((moment, rng.randint(1, left)))
+    proc = subprocess.run([sys.executable, "-c", _KILLED, moment, str(kills[-1][1]), *args],
+                          env=mini.env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == -signal.SIGKILL, (kills, proc.stderr[-3000:])
+    assert not (w / "result.json").exists(), kills
+    if moment == "checkpoint":  # cut while writing: orbax's tmp dir is left behind
+      assert any("tmp" in p.name for p in (w / "checkpoints").iterdir()), kills
+  resumed = mini.train_result(w, "--model", "maxvit")
+  assert resumed["params_sha256"] == whole["params_sha256"], kills
+  assert resumed["variables_sha256"] == whole["variables_sha256"], kills  # BatchNorm stats too
+  assert resumed["pe"] == whole["pe"]
+  lines = [json.loads(x) for x in (w / "metrics.jsonl").read_text().splitlines()]
+  assert [x["step"] for x in lines if "loss" in x] == list(range(1, 9))  # none lost or twice
+  assert [x["step"] for x in lines if "test/pe" in x] == [4, 8]
+
+
 def test_init_from_starts_from_another_runs_final_variables(mini, tiny_run, tmp_path):
   from vot_jax import evaluate
   from vot_jax.models import create_model
@@ -136,50 +239,68 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(mini, tmp_path
 
 _EIGHT_VS_ONE = textwrap.dedent("""
     import json, sys
-    import jax, numpy as np
+    import jax, numpy as np, optax
     from vot_jax import checkpoint, data, parallel, train
     from vot_jax.config import TrainConfig
     from vot_jax.models import create_model
 
-    cfg = TrainConfig(workdir="unused", variant="swin", preset="tiny", lr=1e-3)
+    variant = sys.argv[2]
+    cfg = TrainConfig(workdir="unused", variant=variant, preset="tiny", lr=1e-3)
     # Smaller than tiny (one stage, 32 px), to compile quickly; the step is the same code.
-    model = create_model("swin", "tiny", image_size=32, depths=(2,), heads=(1,),
-                         downscaling=(4,), temporal_depth=1)
-    opt = train.make_optimizer(cfg, train.learning_rate_schedule(cfg, 10))
+    # MaxViT keeps its dropout and BatchNorm: both must see the batch as one on 8 devices.
+    smaller = ({"depths": (2,), "heads": (1,), "downscaling": (4,)} if variant == "swin"
+               else {"dims": (16,), "depths": (1,)})
+    model = create_model(variant, "tiny", image_size=32, temporal_depth=1, **smaller)
+    # Adam as training runs it, and SGD at lr 1, whose update is minus the gradient: Adam
+    # divides each gradient by its own size, so a gradient that is float noise (a bias before
+    # BatchNorm: exactly zero in exact arithmetic) moves its parameter by about lr either way.
+    optimizers = {"adam": train.make_optimizer(cfg, train.learning_rate_schedule(cfg, 10)),
+                  "sgd": optax.inject_hyperparams(optax.sgd)(learning_rate=1.0)}
     rng = np.random.default_rng(0)
     batch = {"video": rng.integers(0, 256, (8, 25, 32, 32, 3), dtype=np.uint8),
              "label": (rng.random((8, 12, 16)) < 0.2).astype(np.float32)}
     meshes = {n: parallel.make_mesh(jax.devices()[:n]) for n in (8, 1)}
-    init = jax.device_get(train.init_state(model, opt, 0, meshes[1]))  # compile init once
-    out = {}
-    for n, mesh in meshes.items():
-      state = jax.device_put(init, parallel.replicated(mesh))
-      before = jax.tree.map(parallel.to_host, state.params)
-      step = train.jit_train_step(train.make_train_step(model, opt), state, mesh)
-      new, metrics = step(state, parallel.to_global(batch, mesh))
-      out[n] = (new, {k: float(v) for k, v in metrics.items()}, before)
     leaves = lambda t: jax.tree.leaves(jax.tree.map(parallel.to_host, t))
-    diff = max(float(np.abs(a - b).max()) for a, b in zip(leaves(out[8][0].params),
-                                                         leaves(out[1][0].params)))
-    update = max(float(np.abs(a - b).max()) for a, b in zip(leaves(out[8][0].params),
-                                                           leaves(out[8][2])))
+    maxdiff = lambda a, b: max((float(np.abs(x - y).max()) for x, y in zip(leaves(a), leaves(b))),
+                               default=0.0)
+    out = {}
+    for name, opt in optimizers.items():
+      init = jax.device_get(train.init_state(model, opt, 0, meshes[1]))  # compile init once
+      for n, mesh in meshes.items():
+        state = jax.device_put(init, parallel.replicated(mesh))
+        step = train.jit_train_step(train.make_train_step(model, opt), state, mesh)
+        new, metrics = step(state, parallel.to_global(batch, mesh))
+        out[name, n] = (new, {k: float(v) for k, v in metrics.items()}, init)
+    adam8, adam1 = out["adam", 8], out["adam", 1]
+    grad8 = jax.tree.map(lambda a, b: b - a, leaves(out["sgd", 8][0].params), leaves(init.params))
+    grad1 = jax.tree.map(lambda a, b: b - a, leaves(out["sgd", 1][0].params), leaves(init.params))
     # A checkpoint written from 8 devices, restored onto 1.
     manager = checkpoint.manager(sys.argv[1], keep=1)
-    checkpoint.save(manager, out[8][0], data.DataState(0, 1))
+    checkpoint.save(manager, adam8[0], data.DataState(0, 1))
     mesh1 = parallel.make_mesh(jax.devices()[:1])
-    restored, ds = checkpoint.restore(manager, 1, train.abstract_state(model, opt, mesh1))
+    restored, ds = checkpoint.restore(manager, 1, train.abstract_state(model, optimizers["adam"],
+                                                                      mesh1))
     manager.close()
-    same = all(np.array_equal(a, b) for a, b in zip(leaves(restored), leaves(out[8][0])))
-    print(json.dumps({"devices": jax.device_count(), "diff": diff, "update": update,
-                      "loss8": out[8][1]["loss"], "loss1": out[1][1]["loss"],
+    same = all(np.array_equal(a, b) for a, b in zip(leaves(restored), leaves(adam8[0])))
+    print(json.dumps({"devices": jax.device_count(),
+                      "update": maxdiff(adam8[0].params, adam8[2].params),
+                      "grad_diff": maxdiff(grad8, grad1),
+                      "grad_max": max(float(np.abs(g).max()) for g in grad1),
+                      # BatchNorm's running statistics (MaxViT; none in Swin).
+                      "stats_diff": maxdiff(adam8[0].model_state, adam1[0].model_state),
+                      "stats_moved": maxdiff(adam8[0].model_state, adam8[2].model_state),
+                      "loss8": adam8[1]["loss"], "loss1": adam1[1]["loss"],
                       "restored_equal": same, "data_state": ds.to_json(),
                       "restored_devices": len(jax.tree.leaves(restored)[0].sharding.device_set)}))
 """)
 
 
-def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(mini, tmp_path):
+
+@pytest.mark.parametrize("variant", ["swin", "maxvit"])
+def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(mini, tmp_path,
+                                                                           variant):
   proc = subprocess.run(
-    [sys.executable, "-c", _EIGHT_VS_ONE, str(tmp_path / "ckpt")],
+    [sys.executable, "-c", _EIGHT_VS_ONE, str(tmp_path / "ckpt"), variant],
     capture_output=True,
     text=True,
     timeout=600,
@@ -188,8 +309,12 @@ def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(mini,
   assert proc.returncode == 0, proc.stderr[-3000:]
   r = json.loads(proc.stdout.strip().splitlines()[-1])
   assert r["devices"] == 8
-  assert r["update"] > 5e-4  # the step moved the parameters (Adam, lr 1e-3) ...
-  assert r["diff"] < 1e-5  # ... by the same amount on 8 devices and on 1
+  assert r["update"] > 5e-4  # Adam's step moved the parameters (lr 1e-3)
+  # The same gradient on 8 devices and on 1, up to the order of float sums.
+  assert r["grad_max"] > 0 and r["grad_diff"] < 1e-5 * r["grad_max"]
+  assert r["stats_diff"] < 1e-5 * max(1.0, r["stats_moved"])  # BatchNorm saw the whole batch
+  if variant == "maxvit":
+    assert r["stats_moved"] > 1e-3  # (the step did update them)
   assert r["loss8"] == pytest.approx(r["loss1"], rel=1e-5)
   assert r["restored_equal"] and r["restored_devices"] == 1
   assert r["data_state"] == {"epoch": 0, "batch": 1}
