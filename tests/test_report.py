@@ -189,6 +189,7 @@ def _record_of(p, e, pe: float) -> dict:
   return {"variant": cell.variant, "train": cell.train_label, "train_subset": cell.subset,
           "train_group": cell.group, "finetune_size": cell.max_train_examples,
           "source_subset": cell.source_subset, "test": e.test, "pe": pe,
+          "pe_zeros": 3200.0, "pe_train_mean": 2900.0, "skill": 1 - pe / 2900.0,
           "train_cell": cell.id, "eval_id": e.id, "image_size": 64,
           "predictions": f"cells/{cell.id}/eval/{e.test}.npz"}
 

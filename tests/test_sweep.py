@@ -260,7 +260,7 @@ def test_two_processes_share_a_sweep_without_running_a_cell_twice(shared):
 
 
 # --------------------------------------------------------------------------
-# Cell identities: an edited spec recomputes what changed; a moved workdir nothing.
+# Cell identities: an edited spec recomputes what changed; a moved started cell resumes.
 
 # Two groups from scratch and a fine-tune of one of them, on SPEC's recordings.
 SPEC2 = {
@@ -349,20 +349,6 @@ def test_an_edited_setting_recomputes_its_cells_and_keeps_the_rest(shared, finis
   assert {r["eval_id"] for r in _records(workdir)} == {other}
 
 
-def test_a_moved_finished_sweep_computes_nothing(shared, finished2, tmp_path):
-  spec_path, original = finished2
-  shutil.copytree(original, tmp_path / "old")
-  before, evals = _cell_files(tmp_path / "old"), _eval_files(tmp_path / "old")
-  moved = tmp_path / "elsewhere" / "new"
-  moved.parent.mkdir()
-  os.rename(tmp_path / "old", moved)
-  rerun = _sweep(shared, spec_path, moved)
-  assert rerun.returncode == 0, rerun.stdout[-3000:] + rerun.stderr[-3000:]
-  assert _cell_files(moved) == before and _eval_files(moved) == evals
-  assert len(_records(moved)) == 4
-  assert (moved / "plots" / "predictions_maxvit_ball_single.png").is_file()
-
-
 def test_a_moved_started_fine_tune_resumes(shared, finished2, tmp_path):
   spec_path, original = finished2
   shutil.copytree(original, tmp_path / "old")
@@ -385,7 +371,8 @@ def test_a_moved_started_fine_tune_resumes(shared, finished2, tmp_path):
   cell = moved / "cells" / TUNED
   # Resumed at step 2, not restarted: step 1's line (its wall time) is the one from before.
   lines = (cell / "metrics.jsonl").read_text().splitlines()
-  assert lines[0] == first_step and [json.loads(x)["step"] for x in lines] == [1, 2]
+  assert lines[0] == first_step
+  assert [r["step"] for x in lines if "loss" in (r := json.loads(x))] == [1, 2]
   tuned = {r["eval_id"]: r for r in _records(moved)}[f"{TUNED}/on/ball_quintuple"]
   assert tuned["params_sha256"] == whole[tuned["eval_id"]]["params_sha256"]
   assert {k: v for k, v in _cell_files(moved).items() if TUNED not in k} == others

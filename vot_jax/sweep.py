@@ -275,9 +275,9 @@ def write_report(spec: Spec, layout: Layout, records: list[dict]) -> Path:
     plots.append(path)
   curves: dict[str, dict[str, list]] = {}
   for r in records:
-    cells = curves.setdefault(r["train_group"], {})
-    if r["train_cell"] not in cells:
-      cells[r["train_cell"]] = RunDir(layout.cell_dir(r["train_cell"])).read_curve()
+    by_cell = curves.setdefault(r["train_group"], {})
+    if r["train_cell"] not in by_cell:
+      by_cell[r["train_cell"]] = RunDir(layout.cell_dir(r["train_cell"])).read_curve()
   if path := report.plot_learning_curves(curves, plots_dir / "learning_curves.png"):
     plots.append(path)
   plots += _prediction_plots(records, layout, plots_dir)
