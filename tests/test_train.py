@@ -182,7 +182,8 @@ def test_maxvit_killed_in_a_step_a_checkpoint_write_and_evaluation_ends_bit_iden
     # resumes from: a step (the first run: 1..7), a checkpoint (every 2 steps up to 8), a
     # batch of an evaluation (the learning-curve point after epoch 1, if still ahead, and the
     # final one: 5 test videos in 2 batches each).
-    start = max((int(p.name) for p in (w / "checkpoints").glob("[0-9]*")), default=0)
+    start = max((int(p.name) for p in (w / "checkpoints").glob("*") if p.name.isdigit()),
+                default=0)
     left = {"step": 8 - start - 1, "checkpoint": (8 - start) // 2,
             "evaluation": 2 * (2 if start < 4 else 1)}[moment]
     kills.append((moment, rng.randint(1, left)))
