@@ -99,15 +99,37 @@ def time_remat(variant: str, preset: str, precision: str, repeats: int,
   return runs
 
 
-def largest_fitting(rows: Sequence[dict], limit_bytes: float) -> dict[tuple, int | None]:
-  """(variant, precision, remat) -> the largest measured per-device batch whose total fits."""
-  out: dict[tuple, int | None] = {}
+def largest_fitting(rows: Sequence[dict], limit_bytes: float) -> dict[tuple, tuple]:
+  """(variant, precision, remat) -> (the largest measured per-device batch whose total fits,
+  or None; the largest batch a straight line through the two largest measured batches
+  predicts to fit, or None with fewer than two). The total is close to linear in the batch:
+  the state is fixed, the activations grow with it."""
+  groups: dict[tuple, dict[int, int]] = {}
   for r in rows:
-    key = (r["variant"], r["precision"], r["remat"])
-    out.setdefault(key, None)
-    if r["total"] <= limit_bytes and (out[key] or 0) < r["per_device_batch"]:
-      out[key] = r["per_device_batch"]
+    groups.setdefault((r["variant"], r["precision"], r["remat"]), {})[r["per_device_batch"]] = (
+        r["total"])
+  out = {}
+  for key, totals in groups.items():
+    fits = [b for b, t in totals.items() if t <= limit_bytes]
+    estimate = None
+    if len(totals) >= 2:
+      (b1, t1), (b2, t2) = sorted(totals.items())[-2:]
+      per_video = (t2 - t1) / (b2 - b1)
+      estimate = int(b2 + (limit_bytes - t2) // per_video) if per_video > 0 else None
+    out[key] = (max(fits) if fits else None, estimate)
   return out
+
+
+def print_summary(rows: Sequence[dict], limit_gb: float) -> None:
+  print(f"largest per-device batch with total <= {limit_gb:g} GB (measured; linear estimate "
+        "from the two largest measured batches):")
+  for (variant, precision, remat), (measured, estimate) in largest_fitting(
+      rows, limit_gb * GB).items():
+    batches = sorted(r["per_device_batch"] for r in rows
+                     if (r["variant"], r["precision"], r["remat"]) == (variant, precision, remat))
+    print(f"  {variant:<11s} {precision:<9s} remat {'on ' if remat else 'off'}: measured "
+          f"{measured if measured is not None else 'none'} of {batches}; estimate "
+          f"{estimate if estimate is not None else 'n/a'}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -126,7 +148,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                  help="also time the step with remat off and on at this preset")
   p.add_argument("--time-variants", nargs="+", choices=VARIANTS, default=["maxvit", "swin"])
   p.add_argument("--repeats", type=int, default=3)
+  p.add_argument("--summarize", default=None, metavar="JSONL",
+                 help="only print the summary of the rows in this file (of several runs)")
   args = p.parse_args(argv)
+  if args.summarize:
+    with open(args.summarize) as f:
+      print_summary([json.loads(line) for line in f], args.limit_gb)
+    return 0
 
   print(f"machine: {cpu_description()}; jax {jax.__version__} {jax.default_backend()}, "
         f"{jax.device_count()} x {jax.devices()[0].device_kind}")
@@ -148,10 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
           if args.jsonl:
             with open(args.jsonl, "a") as f:
               f.write(json.dumps(r, sort_keys=True) + "\n")
-  print(f"largest measured per-device batch with total <= {args.limit_gb:g} GB:")
-  for (variant, precision, remat), b in largest_fitting(rows, args.limit_gb * GB).items():
-    print(f"  {variant:<11s} {precision:<9s} remat {'on ' if remat else 'off'}: "
-          f"{b if b is not None else 'none'}")
+  print_summary(rows, args.limit_gb)
   if args.time_preset:
     print(f"step time, {args.time_preset} preset, float32, batch 1 per device, "
           f"median of {args.repeats} (interleaved):")
