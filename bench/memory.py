@@ -125,8 +125,8 @@ def print_summary(rows: Sequence[dict], limit_gb: float) -> None:
         "from the two largest measured batches):")
   for (variant, precision, remat), (measured, estimate) in largest_fitting(
       rows, limit_gb * GB).items():
-    batches = sorted(r["per_device_batch"] for r in rows
-                     if (r["variant"], r["precision"], r["remat"]) == (variant, precision, remat))
+    batches = sorted({r["per_device_batch"] for r in rows
+                      if (r["variant"], r["precision"], r["remat"]) == (variant, precision, remat)})
     print(f"  {variant:<11s} {precision:<9s} remat {'on ' if remat else 'off'}: measured "
           f"{measured if measured is not None else 'none'} of {batches}; estimate "
           f"{estimate if estimate is not None else 'n/a'}")
