@@ -1,0 +1,75 @@
+"""The tiny preset of every variant memorises 8 training videos.
+
+This guards the model, the loss, the optimizer and the data alignment together:
+the project's own train step (`train.make_train_step`: Adam, the PE loss,
+dropout and BatchNorm in training mode) on batches from the project's records,
+then the PE in eval mode on the same videos, which must fall below 10% of the
+PE of predicting their mean grid. A model that ignores its input, a label
+misaligned with its video or a broken gradient cannot get there.
+
+Each video keeps frames 0, 8, 16 and 24 of its 25: the label is the whole
+trajectory's, so the model still has to tie what it sees to the grid, and the
+steps stay cheap.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vot_jax import data, evaluate, parallel, train
+from vot_jax.config import VARIANTS, TrainConfig
+from vot_jax.models import create_model
+
+VIDEOS = 8
+FRAMES = slice(0, None, 8)
+MAX_STEPS = 500
+TARGET = 0.10  # training-set PE / PE of the training-mean grid
+# Adam's learning rate, and gradient clipping, per variant. Swin, whose raw-pixel patch
+# embedding makes its activations ~100x larger, needs a lower rate, as in the paper (1e-5
+# against 1e-4): at 3e-3 its training PE hovered at 0.86-1.1 of the constant for 400 steps;
+# at 1e-3 with clipping it reached 0.078 at step 400 (bench/RESULTS.md).
+RECIPE = {"maxvit": (3e-3, None), "maxvit2": (3e-3, None), "maxvit2_ref": (3e-3, None),
+          "swin": (1e-3, 1.0)}
+
+
+@pytest.fixture(scope="module")
+def memorise_set(mini) -> dict[str, np.ndarray]:
+  source = data.open_split("ball_single", "train", image_size=64, data_dir=str(mini.data))
+  examples = [source[i] for i in range(VIDEOS)]
+  return {"video": np.stack([np.asarray(e["video"])[FRAMES] for e in examples]),
+          "label": np.stack([np.asarray(e["label"], np.float32) for e in examples])}
+
+
+# MaxViT-2 and its reference-merge twin share every layer with MaxViT but the second
+# attention's partition: the default run keeps one MaxViT and Swin, `make test-slow` all four.
+_SLOW = ("maxvit2", "maxvit2_ref")
+
+
+@pytest.mark.parametrize("variant", [pytest.param(v, marks=pytest.mark.slow) if v in _SLOW
+                                     else v for v in VARIANTS])
+def test_tiny_preset_memorises_eight_videos(variant, memorise_set, tmp_path):
+  lr, clip = RECIPE[variant]
+  config = TrainConfig(workdir=str(tmp_path), variant=variant, preset="tiny", lr=lr,
+                       grad_clip=clip)
+  model = create_model(variant, "tiny")
+  optimizer = train.make_optimizer(config, config.learning_rate)
+  mesh = parallel.make_mesh()
+  state = train.init_state(model, optimizer, config.seed, mesh)
+  step = train.jit_train_step(train.make_train_step(model, optimizer), state, mesh)
+  batch = parallel.to_global(memorise_set, mesh)
+  labels = jnp.asarray(memorise_set["label"])
+  baseline = float(evaluate.prediction_error(jnp.broadcast_to(labels.mean(0), labels.shape),
+                                             labels))
+  predict = jax.jit(lambda variables, video: model.apply(variables, video, train=False))
+  ratios = []
+  for i in range(1, MAX_STEPS + 1):
+    state, _ = step(state, batch)
+    if i % 25 == 0:
+      pe = float(evaluate.prediction_error(predict(state.variables(), batch["video"]), labels))
+      ratios.append(round(pe / baseline, 3))
+      if ratios[-1] < TARGET:
+        break
+  assert ratios[-1] < TARGET, f"{variant}: training-set PE / baseline every 25 steps: {ratios}"
