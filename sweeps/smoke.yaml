@@ -1,6 +1,6 @@
 # The paper's tables and curves at toy scale, on simulated recordings with the
 # tiny preset: every cell of Table I, Table II and Fig. 5 for VOT-MaxViT.
-# `make demo` runs it (about N minutes on 2 cores); the report lands in
+# `make demo` runs it (about 12 minutes on 2 cores); the report lands in
 # runs/smoke/report.md.
 name: smoke
 data:

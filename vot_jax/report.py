@@ -370,7 +370,8 @@ def report_markdown(records: Sequence[Mapping], *, name: str, group: str,
   if simulated:
     parts.append("> **Simulated data.** These numbers come from recordings made by "
                  "`tfds_cloudgripper.simulate`, not from CloudGripper-Push-1K; they test the "
-                 "pipeline and show trends, they do not reproduce the paper.\n")
+                 "pipeline and do not reproduce the paper. A trend means something only where "
+                 "the models beat their constants (next section).\n")
   parts.append(f"{len(records)} evaluations. PE is on the 255 scale "
                "(mean over the 12x16 cells of (255 R - 255 P)^2, over the test split).\n")
   parts.append(learning_markdown(records, group))
