@@ -390,7 +390,9 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
   run = RunDir(layout.cell_dir(cell))
   result = run.read_result()
   mesh = parallel.make_mesh()
-  model, variables, _ = evaluate.load_trained(run.path, mesh)
+  model, variables, config = evaluate.load_trained(run.path, mesh)
+  train_mean = evaluate.train_label_mean(run, {**config, "data_dir": str(layout.data_dir)},
+                                         model.image_size)
   for e in evals:
     start = time.time()
     saved = run.read_eval(e.test)
@@ -399,8 +401,6 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
       source = data.open_split(e.test, "test", image_size=model.image_size,
                                data_dir=str(layout.data_dir))
       batch = evaluate.eval_batch_size(spec.training["batch_size"], mesh)
-      train_mean = evaluate.train_label_mean(
-          run, {**run.read_config(), "data_dir": str(layout.data_dir)}, model.image_size)
       ev = evaluate.evaluate(model, variables, source, batch, mesh, train_mean=train_mean,
                              workers=spec.training["workers"], programs=programs)
       saved = evaluate.save_evaluation(ev, run, e.test, trained_on=cell.subset,
