@@ -230,3 +230,142 @@ def test_any_valid_spec_and_any_part_of_its_results_render(raw, keep, tmp_path_f
   for name, title in (("table1", "### Table I:"), ("table2", "### Table II:"),
                       ("fig5", "### Fig. 5:")):
     assert (title in text) == (name in s.reports)
+
+
+# --------------------------------------------------------------------------
+# Findings: each of the paper's claims, holding and not, on hand-made records.
+
+
+def _finding(records, key, variants=("maxvit",)):
+  return next(f for f in report.findings(records, "scratch", list(variants)) if f.key == key)
+
+
+def _skilled(record, skill):
+  return {**record, "skill": skill}
+
+
+def test_the_papers_own_tables_recount_to_its_numbers_or_say_where_not():
+  paper_pe = report._PAPER_SELF_PE
+  assert report.background_rises(paper_pe, list(report.PAPER_TABLE1))[:2] == (21, 24)
+  # The text says 12 of 17; Table I's PEs give 10 strictly lower, and Cube Quintuple ties.
+  assert report.maxvit_wins(paper_pe, "maxvit", "maxvit2")[:3] == (10, 1, 17)
+  assert report.largest_gap_group(report.PAPER_TABLE2)[0] == 3
+  # Table II's Background columns: dynamic->static 186/38/164, static->dynamic 13/21/73.
+  below, compared, dynamic, static = report.dynamic_generalises(report.PAPER_TABLE2)
+  assert (below, compared, round(dynamic), round(static)) == (0, 3, 129, 36)
+
+
+def _background_records(double, triple):
+  records = []
+  for obj in ("ball", "cube"):
+    records += [_record("maxvit", f"{obj}_single", f"{obj}_single", 100.0),
+                _record("maxvit", f"{obj}_double", f"{obj}_double", double),
+                _record("maxvit", f"{obj}_triple", f"{obj}_triple", triple)]
+  return records
+
+
+def test_finding_i_more_background_objects_raise_pe():
+  f = _finding(_background_records(150.0, 120.0), "i")
+  assert (f.verdict, f.ours, f.paper) == ("yes", "4/4 cells (4 of 8 not in this sweep)",
+                                          "21/24 cells")
+  f = _finding(_background_records(150.0, 90.0), "i")  # 2 of 4 is not "most cases"
+  assert (f.verdict, f.ours) == ("no", "2/4 cells (4 of 8 not in this sweep)")
+  f = _finding(_background_records(150.0, 120.0)[:1], "i")
+  assert (f.verdict, f.ours) == ("cannot tell", "--") and "Single" in f.why
+
+
+def _pair_records(cross, variant="maxvit", self_pe=10.0):
+  """Table II records whose GP on every column is `cross[group] - self_pe`."""
+  records = []
+  for group, _, _, x, y in report.TABLE2_PAIRS:
+    records += [_record(variant, x, y, cross[group]), _record(variant, y, x, cross[group]),
+                _record(variant, x, x, self_pe), _record(variant, y, y, self_pe)]
+  return records
+
+
+def test_finding_ii_colour_gives_the_largest_gap():
+  cross = {"Friction": 300.0, "Shape": 200.0, "Color": 510.0, "Background": 100.0}
+  f = _finding(_pair_records(cross), "ii")
+  assert f.verdict == "yes"
+  assert f.ours == "Color largest in 1/1 variants (mean GP: Color 500, next Friction 290)"
+  assert f.paper == "Color largest in 3/3 variants (mean GP: Color 1432, next Friction 831)"
+  f = _finding(_pair_records({**cross, "Shape": 610.0}), "ii")
+  assert (f.verdict, f.ours) == ("no", "Color largest in 0/1 variants (mean GP: Color 500, "
+                                       "next Shape 600)")
+  f = _finding(_pair_records(cross)[4:], "ii")  # no Friction pair
+  assert f.verdict == "cannot tell" and "missing: Friction: Foam, Friction: Ball)" in f.why
+
+
+def _background_pair(dynamic_on_static, static_on_dynamic, variant="maxvit"):
+  dyn, static = "icosahedron_quintuple", "icosahedron_quintuple_static"
+  return [_record(variant, dyn, dyn, 20.0), _record(variant, static, static, 30.0),
+          _record(variant, dyn, static, dynamic_on_static),
+          _record(variant, static, dyn, static_on_dynamic)]
+
+
+def test_finding_iii_dynamic_backgrounds_generalise_better():
+  f = _finding(_background_pair(50.0, 120.0), "iii")  # GP 20 vs 100
+  assert (f.verdict, f.ours) == ("yes", "1/1 variants (mean GP dynamic->static 20, "
+                                        "static->dynamic 100)")
+  assert "0/3 variants" in f.paper and "the table says the reverse of the text" in f.paper_note
+  f = _finding(_background_pair(230.0, 120.0), "iii")
+  assert f.verdict == "no" and f.ours.startswith("0/1 variants")
+  records = _background_pair(230.0, 120.0) + _background_pair(40.0, 120.0, "swin")
+  assert _finding(records, "iii", ("maxvit", "swin")).ours.startswith("1/2 variants")
+  assert _finding(_background_pair(50.0, 120.0)[:3], "iii").verdict == "cannot tell"
+
+
+def _variant_pair(maxvit, other, variant="maxvit2"):
+  subsets = report.TABLE1_COLUMNS[:len(maxvit)]
+  return ([_record("maxvit", s, s, pe) for s, pe in zip(subsets, maxvit, strict=True)]
+          + [_record(variant, s, s, pe) for s, pe in zip(subsets, other, strict=True)])
+
+
+def test_finding_iv_maxvit_beats_maxvit2():
+  both = ("maxvit", "maxvit2")
+  f = _finding(_variant_pair([1.0, 2.0, 3.0, 4.0], [2.0, 3.0, 3.0, 1.0]), "iv", both)
+  assert (f.verdict, f.ours) == ("no", "2/4 cells (1 tie)")  # half is not "generally"
+  assert f.paper == "12/17 cells (its Table I's PEs: 10/17, 1 tie)"
+  f = _finding(_variant_pair([1.0, 2.0, 3.0], [2.0, 3.0, 1.0]), "iv", both)
+  assert (f.verdict, f.ours) == ("yes", "2/3 cells (0 ties)")
+  records = _variant_pair([1.0, 2.0, 3.0], [2.0, 3.0, 1.0], "maxvit2_ref")
+  f = _finding(records, "iv", ("maxvit", "maxvit2_ref"))
+  assert f.ours == "2/3 cells (0 ties; against VOT-MaxViT-2 (reference merge))"
+  f = _finding(records, "iv", ("maxvit",))
+  assert (f.verdict, f.ours) == ("cannot tell", "--") and "needs VOT-MaxViT and" in f.why
+
+
+def _finetune_records(pretrained, tuned):
+  records = [_record("maxvit", "ball_single", "ball_quintuple", pretrained)]
+  for size, pe in tuned.items():
+    records.append(_record("maxvit", "ball_quintuple", "ball_quintuple", pe, "finetune", size,
+                           "ball_single"))
+  return records
+
+
+def test_finding_v_small_finetuning_sets_can_hurt():
+  f = _finding(_finetune_records(900.0, {4: 950.0, 8: 1000.0, 16: 700.0}), "v")
+  assert (f.verdict, f.ours) == ("yes", "1/1 curves; PE rises with the set size somewhere in 1/1")
+  f = _finding(_finetune_records(900.0, {4: 850.0, 8: 700.0}), "v")
+  assert (f.verdict, f.ours) == ("no", "0/1 curves; PE rises with the set size somewhere in 0/1")
+  f = _finding(_finetune_records(900.0, {}), "v")
+  assert (f.verdict, f.ours) == ("cannot tell", "--") and "size 0" in f.why
+
+
+def test_findings_section_says_what_fails_and_which_models_did_not_learn():
+  records = [_skilled(r, -0.1) for r in _background_records(150.0, 90.0)]
+  records += [_skilled(r, 0.5) for r in _finetune_records(900.0, {4: 950.0})]
+  records[-1]["skill"] = -0.2  # the fine-tuned model does not beat its constant
+  text = report.findings_markdown(records, "scratch", ["maxvit"])
+  assert text.startswith("## Findings\n")
+  assert "| (i) | **more background objects raise PE**" in text
+  assert "| 21/24 cells | 2/4 cells (4 of 8 not in this sweep) | no | no: none of 6 beats" in text
+  assert "Finding (i), more background objects raise PE, does **not** hold" in text
+  assert "Row (i) compares models that did not learn: 6 of its 6 evaluations" in text
+  assert "| yes | partly: 1 of 2 do not beat their constant |" in text
+  assert "In row (v), 1 of 2 evaluations do not beat their train-mean constant" in text
+  assert "Finding (ii) cannot be evaluated from these records: no variant has all" in text
+  assert report.SIMULATOR_CAVEAT in text
+  assert "its own Table I give 10 of 17 (1 tie)" in text
+  assert report.SIMULATOR_CAVEAT not in report.findings_markdown(records, "scratch", ["maxvit"],
+                                                                 simulated=False)

@@ -7,6 +7,8 @@ rule lives in `vot_jax.scores.generalisation_gap`, used for every cell.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -359,6 +361,343 @@ def plot_learning_curves(curves: Mapping[str, Mapping[str, Sequence[tuple[int, f
   path.parent.mkdir(parents=True, exist_ok=True)
   fig.savefig(path, dpi=110)
   return path
+
+
+# --------------------------------------------------------------------------
+# Findings: the paper's five claims, each counted on the sweep's records the way the
+# paper counts it on its own tables.
+
+# What the paper's text states (the recounts of its tables sit beside them).
+PAPER_BACKGROUND_CELLS = (21, 24)  # Sec. V-B "Complexity": Double/Triple PE above Single, Table I
+PAPER_MAXVIT_CELLS = (12, 17)  # Sec. V-B, last paragraph: MaxViT below MaxViT-2, Table I
+_PAPER_SELF_PE = {(v, s, s): row[s][0] for v, row in PAPER_TABLE1.items() for s in TABLE1_COLUMNS}
+_BACKGROUND_PAIR = 3  # TABLE2_PAIRS index of Dynamic/Static
+SIMULATOR_CAVEAT = ("On simulated data the simulator decides much of each answer: object "
+                    "physics, rendering and clutter are all `tfds_cloudgripper.simulate`'s, so "
+                    "these rows test the simulator as much as the models.")
+
+
+@dataclasses.dataclass(frozen=True)
+class Finding:
+  """One of the paper's findings beside the sweep's number in the same form."""
+
+  key: str  # "i" .. "v", as the report numbers them
+  title: str  # the finding in a few words
+  claim: str  # how it is counted, and where the paper says it
+  paper: str  # the paper's number
+  ours: str  # the sweep's number; "--" when it cannot tell
+  verdict: str  # "yes", "no" or "cannot tell"
+  why: str = ""  # for "cannot tell": what is missing
+  skills: tuple[float | None, ...] = ()  # skill of each evaluation behind `ours`
+  paper_note: str = ""  # where the paper's own table disagrees with its text
+
+
+def _majority(hits: int, compared: int) -> str:
+  """The paper's "most cases": more than half of the cells compared."""
+  return "cannot tell" if compared == 0 else "yes" if 2 * hits > compared else "no"
+
+
+def background_rises(pe: Mapping[tuple[str, str, str], float],
+                     variants: Sequence[str]) -> tuple[int, int, list[tuple[str, str, str]]]:
+  """Table I cells (variant, object, Double or Triple) whose self PE is above the same
+  variant's Single self PE of that object: (above, compared, the evaluations compared).
+  Quintuple stays out, as in the paper's count (its PEs fall there, Sec. V-B)."""
+  above, compared, used = 0, 0, set()
+  for variant in variants:
+    for obj in TABLE1_OBJECTS:
+      single = (variant, f"{obj}_single", f"{obj}_single")
+      for background in ("double", "triple"):
+        cell = (variant, f"{obj}_{background}", f"{obj}_{background}")
+        if single in pe and cell in pe:
+          compared += 1
+          above += pe[cell] > pe[single]
+          used |= {single, cell}
+  return above, compared, sorted(used)
+
+
+def maxvit_wins(pe: Mapping[tuple[str, str, str], float], a: str,
+                b: str) -> tuple[int, int, int, list[tuple[str, str, str]]]:
+  """Table I subsets where variant `a`'s self PE is below `b`'s: (below, ties, compared,
+  the evaluations compared)."""
+  below = ties = compared = 0
+  used = []
+  for subset in TABLE1_COLUMNS:
+    ka, kb = (a, subset, subset), (b, subset, subset)
+    if ka in pe and kb in pe:
+      compared += 1
+      below += pe[ka] < pe[kb]
+      ties += pe[ka] == pe[kb]
+      used += [ka, kb]
+  return below, ties, compared, used
+
+
+def _group_means(row: Sequence[float]) -> dict[str, float]:
+  """Table II group -> the mean of its two GPs."""
+  return {g: (row[2 * i] + row[2 * i + 1]) / 2 for i, (g, *_) in enumerate(TABLE2_PAIRS)}
+
+
+def largest_gap_group(rows: Mapping[str, Sequence[float | None]]) -> tuple[int, dict[str, float]]:
+  """(variants whose largest Table II group mean is Color, the group means over the
+  variants with all eight GPs); (0, {}) when none has all eight."""
+  complete = [r for v, r in rows.items() if v != "Average" and None not in r]
+  if not complete:
+    return 0, {}
+  colour = 0
+  for row in complete:
+    means = _group_means(row)
+    colour += max(means, key=means.__getitem__) == "Color"
+  return colour, _group_means(list(np.mean(np.array(complete, dtype=float), axis=0)))
+
+
+def dynamic_generalises(
+    rows: Mapping[str, Sequence[float | None]]) -> tuple[int, int, float, float]:
+  """Variants whose GP trained-on-Dynamic-tested-on-Static is below the reverse one's:
+  (below, compared, mean dynamic->static GP, mean static->dynamic GP)."""
+  i = 2 * _BACKGROUND_PAIR
+  pairs = [(r[i], r[i + 1]) for v, r in rows.items()
+           if v != "Average" and r[i] is not None and r[i + 1] is not None]
+  if not pairs:
+    return 0, 0, float("nan"), float("nan")
+  dynamic, static = np.mean(np.array(pairs, dtype=float), axis=0)
+  return sum(d < s for d, s in pairs), len(pairs), float(dynamic), float(static)
+
+
+def _table2_evaluations(variant: str, pair: tuple) -> list[tuple[str, str, str]]:
+  _, _, _, x, y = pair
+  return [(variant, x, y), (variant, y, y), (variant, y, x), (variant, x, x)]
+
+
+def finetune_hurts(records: Sequence[Mapping]) -> tuple[int, int, int, int, list[float | None]]:
+  """Fig. 5 curves (`finetune_curves`) whose smallest fine-tuning set gives a higher PE
+  than the pre-trained model before fine-tuning: (higher, compared, curves where PE rises
+  somewhere with the set size, curves with two or more sizes, the skills of the
+  evaluations compared)."""
+  tuned_skill = {(r["variant"], r["train_subset"], r["finetune_size"]): r.get("skill")
+                 for r in records
+                 if r.get("finetune_size") is not None and r["test"] == r["train_subset"]}
+  sources = {(r["variant"], r["source_subset"], r["train_subset"]) for r in records
+             if r.get("finetune_size") is not None}
+  zero_skill = {(r["variant"], r["test"]): r.get("skill") for r in records
+                if r.get("finetune_size") is None
+                and (r["variant"], r["train_subset"], r["test"]) in sources}
+  higher = compared = rising = long = 0
+  skills: list[float | None] = []
+  for variant, subsets in finetune_curves(records).items():
+    for subset, points in subsets.items():
+      tuned = [(n, pe) for n, pe in points if n > 0]
+      start = dict(points).get(0)
+      if start is not None and tuned:
+        compared += 1
+        higher += tuned[0][1] > start
+        skills += [zero_skill.get((variant, subset)),
+                   tuned_skill.get((variant, subset, tuned[0][0]))]
+      if len(tuned) >= 2:
+        long += 1
+        rising += any(b > a for (_, a), (_, b) in itertools.pairwise(tuned))
+  return higher, compared, rising, long, skills
+
+
+def _finding_background(pe, skill, variants) -> Finding:
+  above, compared, used = background_rises(pe, variants)
+  p_above, p_compared, _ = background_rises(_PAPER_SELF_PE, tuple(PAPER_TABLE1))
+  paper = f"{PAPER_BACKGROUND_CELLS[0]}/{PAPER_BACKGROUND_CELLS[1]} cells"
+  if (p_above, p_compared) != PAPER_BACKGROUND_CELLS:
+    paper += f" (its Table I's PEs: {p_above}/{p_compared})"
+  possible = len(variants) * len(TABLE1_OBJECTS) * 2
+  ours = f"{above}/{compared} cells" if compared else "--"
+  if 0 < compared < possible:
+    ours += f" ({possible - compared} of {possible} not in this sweep)"
+  return Finding(
+      "i", "more background objects raise PE",
+      "Double and Triple self PE above Single's, per variant and object (Table I; "
+      "Sec. V-B, Complexity: \"higher ... for most cases (21 out of 24)\")",
+      paper, ours, _majority(above, compared),
+      "" if compared else "no object has its Single and its Double or Triple model each "
+      "tested on its own subset", tuple(skill.get(k) for k in used))
+
+
+def _finding_colour(pe, skill, variants) -> Finding:
+  rows = table2_cells(pe, variants)
+  colour, means = largest_gap_group(rows)
+  p_colour, p_means = largest_gap_group(PAPER_TABLE2)
+
+  def number(hits, means, n):
+    top = sorted(means, key=means.__getitem__, reverse=True)
+    nxt = next(g for g in top if g != "Color")
+    return (f"Color largest in {hits}/{n} variants (mean GP: Color {means['Color']:.0f}, "
+            f"next {nxt} {means[nxt]:.0f})")
+
+  complete = [v for v in variants if None not in rows[v]]
+  if not complete:
+    columns = [f"{g}: {c}" for g, x, y, _, _ in TABLE2_PAIRS for c in (x, y)]
+    missing = [c for i, c in enumerate(columns) if any(rows[v][i] is None for v in variants)]
+    return Finding("ii", "a colour change gives the largest GP", _COLOUR_CLAIM,
+                   number(p_colour, p_means, len(PAPER_TABLE2)), "--", "cannot tell",
+                   "no variant has all eight Table II GPs (missing: " + ", ".join(missing) + ")")
+  used = [k for v in complete for pair in TABLE2_PAIRS for k in _table2_evaluations(v, pair)]
+  verdict = "yes" if max(means, key=means.__getitem__) == "Color" else "no"
+  return Finding("ii", "a colour change gives the largest GP", _COLOUR_CLAIM,
+                 number(p_colour, p_means, len(PAPER_TABLE2)),
+                 number(colour, means, len(complete)), verdict,
+                 skills=tuple(skill.get(k) for k in dict.fromkeys(used)))
+
+
+_COLOUR_CLAIM = ("the Color pair (Ball_R/Ball_G) has the largest mean GP of the four Table II "
+                 "groups (Table II; Sec. V-C, Color: \"the highest among the four controlled "
+                 "experiments\")")
+
+
+def _finding_dynamics(pe, skill, variants) -> Finding:
+  rows = table2_cells(pe, variants)
+  below, compared, dynamic, static = dynamic_generalises(rows)
+  p_below, p_compared, p_dynamic, p_static = dynamic_generalises(PAPER_TABLE2)
+
+  def number(below, compared, dynamic, static):
+    return (f"{below}/{compared} variants (mean GP dynamic->static {dynamic:.0f}, "
+            f"static->dynamic {static:.0f})")
+
+  note = ""
+  if _majority(p_below, p_compared) != "yes":
+    note = ("The paper states finding (iii) in words (Sec. V-B, Dynamics; Sec. V-E (i)), but "
+            "its own Table II, read by its own column rule (column X: trained on X, tested on "
+            "its partner, minus the partner's scratch PE), has the dynamic->static GP below "
+            f"the static->dynamic one in only {number(p_below, p_compared, p_dynamic, p_static)}"
+            ": the table says the reverse of the text, or its Background columns are labelled "
+            "the other way round.")
+  used = [k for v in variants if rows[v][2 * _BACKGROUND_PAIR] is not None
+          and rows[v][2 * _BACKGROUND_PAIR + 1] is not None
+          for k in _table2_evaluations(v, TABLE2_PAIRS[_BACKGROUND_PAIR])]
+  return Finding(
+      "iii", "dynamic backgrounds generalise to static ones better than the reverse",
+      "GP of the Icosahedron Quintuple (dynamic) model on Quintuple_Static below the GP of "
+      "the Quintuple_Static model on Quintuple (Table II, Background; Sec. V-B, Dynamics)",
+      f"stated in the text; its Table II: {number(p_below, p_compared, p_dynamic, p_static)}",
+      number(below, compared, dynamic, static) if compared else "--",
+      _majority(below, compared),
+      "" if compared else "needs icosahedron_quintuple and icosahedron_quintuple_static each "
+      "trained, tested on itself and on the other", tuple(skill.get(k) for k in used), note)
+
+
+def _finding_maxvit(pe, skill, variants) -> Finding:
+  p_below, p_ties, p_compared, _ = maxvit_wins(_PAPER_SELF_PE, "maxvit", "maxvit2")
+  paper = f"{PAPER_MAXVIT_CELLS[0]}/{PAPER_MAXVIT_CELLS[1]} cells"
+  note = ""
+  if (p_below, p_compared) != PAPER_MAXVIT_CELLS:
+    paper += f" (its Table I's PEs: {p_below}/{p_compared}, {p_ties} tie)"
+    note = (f"The paper states {PAPER_MAXVIT_CELLS[0]} of {PAPER_MAXVIT_CELLS[1]} for finding "
+            f"(iv) (Sec. V-B); the PEs of its own Table I give {p_below} of {p_compared} "
+            f"({p_ties} tie), counting a cell where MaxViT's PE is strictly lower.")
+  claim = ("VOT-MaxViT's self PE below VOT-MaxViT-2's, per Table I subset (Table I; Sec. V-B: "
+           "\"outperforms VOT-MaxViT-2 (12 out of 17 cases)\")")
+  title = "MaxViT beats MaxViT-2"
+  other = next((v for v in ("maxvit2", "maxvit2_ref") if v in variants), None)
+  if "maxvit" not in variants or other is None:
+    return Finding("iv", title, claim, paper, "--", "cannot tell",
+                   "needs VOT-MaxViT and VOT-MaxViT-2 in one sweep; it has "
+                   + ", ".join(VARIANT_TITLES.get(v, v) for v in variants), paper_note=note)
+  below, ties, compared, used = maxvit_wins(pe, "maxvit", other)
+  ours = "--"
+  if compared:
+    ours = f"{below}/{compared} cells ({ties} tie{'s' * (ties != 1)}"
+    ours += f"; against {VARIANT_TITLES[other]})" if other != "maxvit2" else ")"
+  return Finding("iv", title, claim, paper, ours, _majority(below, compared),
+                 "" if compared else "no Table I subset has both variants trained and tested "
+                 "on it", tuple(skill.get(k) for k in used), note)
+
+
+def _finding_finetune(records) -> Finding:
+  higher, compared, rising, long, skills = finetune_hurts(records)
+  ours = "--"
+  if compared:
+    ours = f"{higher}/{compared} curves"
+    if long:
+      ours += f"; PE rises with the set size somewhere in {rising}/{long}"
+  verdict = "cannot tell" if not compared else "yes" if higher else "no"
+  return Finding(
+      "v", "small fine-tuning sets can hurt",
+      "PE after fine-tuning on the smallest set above the pre-trained model's PE before it, "
+      "on the fine-tuning subset (Fig. 5; Sec. V-E (iii): \"fine-tuning may even have a "
+      "negative effect on model performance if the dataset size is not large enough\"; Sec. "
+      "V-D: PE may rise with the set size while it is small); holds if any curve shows it",
+      "stated; no numbers published (Fig. 5 is a plot)", ours, verdict,
+      "" if compared else "needs a fine-tuning group with its source model evaluated on the "
+      "fine-tuning subset (Fig. 5's size 0) and a fine-tuned model evaluated on it",
+      tuple(skills))
+
+
+def findings(records: Sequence[Mapping], group: str, variants: Sequence[str]) -> list[Finding]:
+  """The paper's five findings, each counted on the sweep's records: from-scratch group
+  `group` for Tables I and II, every fine-tuning group for Fig. 5."""
+  pe = pe_lookup(records, group)
+  skill = skill_lookup(records, group)
+  return [_finding_background(pe, skill, variants), _finding_colour(pe, skill, variants),
+          _finding_dynamics(pe, skill, variants), _finding_maxvit(pe, skill, variants),
+          _finding_finetune(records)]
+
+
+def _learned(skills: Sequence[float | None]) -> tuple[int, int, int]:
+  """(beat their constant, do not, no baseline): a NaN skill has no baseline."""
+  good = sum(s is not None and s > 0 for s in skills)
+  bad = sum(s is not None and s <= 0 for s in skills)
+  return good, bad, len(skills) - good - bad
+
+
+def _evidence(skills: Sequence[float | None]) -> str:
+  if not skills:
+    return "--"
+  good, bad, unknown = _learned(skills)
+  n = len(skills)
+  if good == n:
+    return f"yes: all {n} beat their constant"
+  if good == 0 and bad:
+    return f"no: none of {n} beats its constant"
+  if unknown == n:
+    return f"unknown: none of {n} has a baseline"
+  parts = [f"{bad} of {n} do not beat their constant"] if bad else []
+  parts += [f"{unknown} of {n} have no baseline"] if unknown else []
+  return "partly: " + "; ".join(parts)
+
+
+def findings_markdown(records: Sequence[Mapping], group: str, variants: Sequence[str],
+                      simulated: bool = True) -> str:
+  """## Findings: one row per paper finding (its number, the sweep's, whether it holds
+  here), then in words every finding that does not hold, cannot be told, or rests on
+  models that did not beat their constants."""
+  rows = findings(records, group, variants)
+  table = _markdown_table(
+      ["", "finding (how it is counted; where the paper says it)", "paper", "this sweep",
+       "holds here?", "models learned? (evaluations behind the number)"],
+      ([f"({f.key})", f"**{f.title}**: {f.claim}", f.paper, f.ours, f.verdict,
+        _evidence(f.skills)] for f in rows))
+  notes = []
+  for f in rows:
+    if f.verdict == "no":
+      notes.append(f"- Finding ({f.key}), {f.title}, does **not** hold in this sweep: "
+                   f"{f.ours} (the paper: {f.paper}).")
+    elif f.verdict == "cannot tell":
+      notes.append(f"- Finding ({f.key}) cannot be evaluated from these records: {f.why}.")
+    good, bad, _ = _learned(f.skills)
+    if bad and not good:
+      notes.append(f"- Row ({f.key}) compares models that did not learn: {bad} of its "
+                   f"{len(f.skills)} evaluations do not beat their train-mean constant, so its "
+                   "verdict is no evidence for or against the finding.")
+    elif bad:
+      notes.append(f"- In row ({f.key}), {bad} of {len(f.skills)} evaluations do not beat "
+                   "their train-mean constant: the comparisons that use them are between models "
+                   "that did not learn.")
+  papers = [f"- {f.paper_note}" for f in rows if f.paper_note]
+  parts = ["## Findings\n",
+           "The paper's findings, each counted on this sweep's records the way the paper "
+           f"counts it on its own tables (Table I/II cells from group `{group}`). A row is "
+           "evidence only where its models beat their train-mean constant (skill > 0).\n",
+           table + "\n"]
+  if simulated:
+    parts.append(SIMULATOR_CAVEAT + "\n")
+  if notes:
+    parts.append("\n".join(notes) + "\n")
+  if papers:
+    parts.append("**The paper's own numbers**\n\n" + "\n".join(papers) + "\n")
+  return "\n".join(parts)
 
 
 def report_markdown(records: Sequence[Mapping], *, name: str, group: str,
