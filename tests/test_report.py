@@ -230,6 +230,7 @@ def test_any_valid_spec_and_any_part_of_its_results_render(raw, keep, tmp_path_f
   for name, title in (("table1", "### Table I:"), ("table2", "### Table II:"),
                       ("fig5", "### Fig. 5:")):
     assert (title in text) == (name in s.reports)
+  assert "## Findings" in text and "| (v) |" in text
 
 
 # --------------------------------------------------------------------------
@@ -369,3 +370,6 @@ def test_findings_section_says_what_fails_and_which_models_did_not_learn():
   assert "its own Table I give 10 of 17 (1 tie)" in text
   assert report.SIMULATOR_CAVEAT not in report.findings_markdown(records, "scratch", ["maxvit"],
                                                                  simulated=False)
+  full = report.report_markdown(records, name="s", group="scratch", variants=["maxvit"],
+                                reports=[], simulated=True)
+  assert "## Findings" in full

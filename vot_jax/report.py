@@ -720,6 +720,7 @@ def report_markdown(records: Sequence[Mapping], *, name: str, group: str,
     parts.append(table2_markdown(records, group, variants))
   if "fig5" in reports:
     parts.append(fig5_markdown(records))
+  parts.append(findings_markdown(records, group, variants, simulated))
   if plots:
     parts.append("### Plots\n\n" + "\n".join(f"![{p.stem}](plots/{p.name})" for p in plots))
   return "\n".join(parts) + "\n"
