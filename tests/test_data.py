@@ -128,6 +128,19 @@ def test_eval_batches_pad_and_mask_every_example_once(dataset):
   assert rows == ids
 
 
+def test_labels_are_the_records_grids_without_decoding_video(dataset):
+  kw = {"image_size": SIZE, "data_dir": str(dataset["data_dir"])}
+  grids = data.labels("ball_single", "test", **kw)
+  test = dataset["test"]
+  expected = np.stack([np.asarray(test[i]["label"], np.float32) for i in range(len(test))])
+  np.testing.assert_array_equal(grids, expected)
+  first = data.labels("ball_single", "train", max_examples=3, **kw)
+  np.testing.assert_allclose(data.label_mean("ball_single", max_examples=3, **kw),
+                             first.mean(0), rtol=1e-6)
+  with pytest.raises(ValueError, match="max_train_examples=999"):
+    data.labels("ball_single", "train", max_examples=999, **kw)
+
+
 def test_opening_missing_data_names_how_to_build_it_and_builds_nothing(dataset, tmp_path):
   empty = tmp_path / "prepared"
   with pytest.raises(data.NotPreparedError) as e:

@@ -269,15 +269,21 @@ def open_split(subset: str, split: str, *, image_size: int, data_dir: str,
                                                                          decoders=decoders)
 
 
+def labels(subset: str, split: str, *, image_size: int, data_dir: str,
+           max_examples: int | None = None) -> np.ndarray:
+  """(N, 12, 16) float32: the label grids of `split` in record order (the first
+  `max_examples`), read without decoding any video."""
+  labels_only = {"video": _KeepEncoded(), "bottom_video": _KeepEncoded()}
+  source = _prepared_builder(subset, image_size, data_dir).as_data_source(
+      split, decoders=labels_only)
+  n = num_train_examples(source, max_examples)
+  return np.stack([np.asarray(source[i]["label"], np.float32) for i in range(n)])
+
+
 def label_mean(subset: str, *, image_size: int, data_dir: str,
                max_examples: int | None = None) -> np.ndarray:
   """(12, 16) float32: the mean label grid of the training examples a run uses (the
   first `max_examples` in record order), read without decoding any video."""
-  labels_only = {"video": _KeepEncoded(), "bottom_video": _KeepEncoded()}
-  source = _prepared_builder(subset, image_size, data_dir).as_data_source(
-      "train", decoders=labels_only)
-  n = num_train_examples(source, max_examples)
-  total = np.zeros_like(np.asarray(source[0]["label"], np.float64))
-  for i in range(n):
-    total += np.asarray(source[i]["label"], np.float64)
-  return (total / n).astype(np.float32)
+  grids = labels(subset, "train", image_size=image_size, data_dir=data_dir,
+                 max_examples=max_examples)
+  return grids.mean(axis=0, dtype=np.float64).astype(np.float32)
