@@ -54,6 +54,12 @@ class VOT(nn.Module):
   temporal: TemporalConfig
   num_tokens: int = 8
   token_learner_ff_mult: int = 2
+  # The tiny preset's additions (all off in the paper preset, which is the reference's):
+  # (row, col) coordinates joined to the encoder map, TokenLearner pooling, and a LayerNorm on
+  # the tokens before the frame embedding. See `_CONFIGS` for why.
+  map_coords: bool = False
+  token_pooling: str = "mean"
+  token_norm: bool = False
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -61,7 +67,12 @@ class VOT(nn.Module):
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
     encoder = MaxViT if isinstance(self.spatial, MaxViTConfig) else Swin
     self.encoder = encoder(self.spatial, **kw)
-    self.token_learner = TokenLearner(self.num_tokens, self.token_learner_ff_mult, **kw)
+    self.token_learner = TokenLearner(self.num_tokens, self.token_learner_ff_mult,
+                                      self.token_pooling, **kw)
+    if self.map_coords:
+      self.coordinate_mix = dense(self.spatial.out_dim, self.spatial.out_dim + 2, **kw)
+    if self.token_norm:
+      self.tokens_norm = layer_norm(use_bias=True, **kw)
     # The temporal stack and head always compute in float32: their keys and values are
     # projected from the un-normalised residual stream (as the reference), so attention logits
     # are large and bfloat16 rounding flips the softmax (17% error on identical tokens at init).
@@ -86,7 +97,11 @@ class VOT(nn.Module):
     b, t = video.shape[:2]
     frames = video.reshape(b * t, *video.shape[2:]).astype(self.dtype)
     feats = self.encoder(frames, train=train)
+    if self.map_coords:
+      feats = self.coordinate_mix(jnp.concatenate([feats, _coordinates(feats)], axis=-1))
     tokens = self.token_learner(feats)
+    if self.token_norm:
+      tokens = self.tokens_norm(tokens)
     tokens = tokens.reshape(b, t, self.num_tokens, tokens.shape[-1])
     pos = posemb_sincos_1d(t, tokens.shape[-1])
     return self.transformer(tokens.astype(jnp.float32) + pos[None, :, None, :], train=train)
@@ -97,14 +112,33 @@ class VOT(nn.Module):
     return logits.reshape(-1, *GRID)
 
 
+def _coordinates(feats: jax.Array) -> jax.Array:
+  """(N, h, w, 2): each position's (row, col), from -1 to 1, in `feats`' dtype."""
+  n, h, w, _ = feats.shape
+  rows, cols = jnp.meshgrid(jnp.linspace(-1, 1, h), jnp.linspace(-1, 1, w), indexing="ij")
+  return jnp.broadcast_to(jnp.stack([rows, cols], -1), (n, h, w, 2)).astype(feats.dtype)
+
+
 _TEMPORAL_PAPER = TemporalConfig()
 _TEMPORAL_TINY = TemporalConfig(depth=2, heads=8, dim_head=8)
 # Tiny: 64x64 frames, two stages down to an 8x8 map, window 4 (so block and grid partitions
-# differ, and Swin's shifted windows wrap); few layers keep CPU compiles short.
-_MAXVIT_TINY = MaxViTConfig(stem_dim=16, dims=(16, 32), depths=(1, 1), dim_head=8, window=4)
+# differ, and Swin's shifted windows wrap); few layers keep CPU compiles short. Measured on
+# simulated data (bench/RESULTS.md, "Does VOT learn at small scale?"):
+# - the last stage is 96 wide: the head is linear on the pooled token, and no linear map from
+#   32 numbers to the 192 cells gets below 0.5 of the train-mean constant's PE even when the
+#   32 numbers are chosen knowing the label (96: 0.03; bench/label_bounds.py);
+# - the position of a small object reaches the tokens: coordinates joined to the encoder map,
+#   softmax TokenLearner pooling, a LayerNorm on the tokens (without it, the frame embedding
+#   is ~20x the tokens, and videos differ by 0.2% of the pooled vector at init, 2.7% with it);
+# - no dropout: a few thousand videos are memorised long before dropout would matter.
+# The input stays the reference's raw 0..255 pixels.
+_MAXVIT_TINY = MaxViTConfig(stem_dim=16, dims=(16, 96), depths=(1, 1), dim_head=8, window=4,
+                            dropout=0.0)
 _SWIN_TINY = SwinConfig(
-  embed_dim=16, depths=(2, 2), heads=(2, 4), head_dim=8, window=4, downscaling=(4, 2)
+  embed_dim=48, depths=(2, 2), heads=(6, 12), head_dim=8, window=4, downscaling=(4, 2)
 )
+_TINY = {"image_size": 64, "temporal": _TEMPORAL_TINY, "map_coords": True,
+         "token_pooling": "softmax", "token_norm": True}
 _CONFIGS: dict[tuple[str, str], dict[str, Any]] = {
   ("maxvit", "paper"): {"image_size": 224, "spatial": MaxViTConfig(), "temporal": _TEMPORAL_PAPER},
   ("maxvit2", "paper"): {
@@ -118,18 +152,15 @@ _CONFIGS: dict[tuple[str, str], dict[str, Any]] = {
     "temporal": _TEMPORAL_PAPER,
   },
   ("swin", "paper"): {"image_size": 224, "spatial": SwinConfig(), "temporal": _TEMPORAL_PAPER},
-  ("maxvit", "tiny"): {"image_size": 64, "spatial": _MAXVIT_TINY, "temporal": _TEMPORAL_TINY},
+  ("maxvit", "tiny"): {**_TINY, "spatial": _MAXVIT_TINY},
   ("maxvit2", "tiny"): {
-    "image_size": 64,
-    "spatial": dataclasses.replace(_MAXVIT_TINY, second_attention="block"),
-    "temporal": _TEMPORAL_TINY,
+    **_TINY, "spatial": dataclasses.replace(_MAXVIT_TINY, second_attention="block")
   },
   ("maxvit2_ref", "tiny"): {
-    "image_size": 64,
+    **_TINY,
     "spatial": dataclasses.replace(_MAXVIT_TINY, second_attention="block", second_merge="grid"),
-    "temporal": _TEMPORAL_TINY,
   },
-  ("swin", "tiny"): {"image_size": 64, "spatial": _SWIN_TINY, "temporal": _TEMPORAL_TINY},
+  ("swin", "tiny"): {**_TINY, "spatial": _SWIN_TINY},
 }
 
 # The encoder fields that make a MaxViT variant what it is: overrides may not change them.
@@ -138,7 +169,8 @@ _DEFINING = {
   "maxvit2": {"second_attention": "block", "second_merge": None},
   "maxvit2_ref": {"second_attention": "block", "second_merge": "grid"},
 }
-_TOP_LEVEL = ("image_size", "num_tokens", "token_learner_ff_mult", "dtype", "param_dtype")
+_TOP_LEVEL = ("image_size", "num_tokens", "token_learner_ff_mult", "map_coords", "token_pooling",
+              "token_norm", "dtype", "param_dtype")
 _TEMPORAL_PREFIX = "temporal_"
 
 
