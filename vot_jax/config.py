@@ -32,6 +32,9 @@ SCHEDULES = ("constant", "cosine")
 # and "device" decode the training split once and keep it in that memory (vot_jax.cache).
 CACHES = ("none", "host", "device")
 GRID = GRID_HW  # (rows, columns) of the label and of the model's output
+# Top-camera frames kept of the 50 a recording has: 0, 2, .., 48, the paper's 25. The label
+# is the whole trajectory's at any stride.
+FRAME_STRIDE = 2
 
 
 def default_data_dir() -> str:
@@ -82,6 +85,9 @@ class TrainConfig:
   grad_clip: float | None = _setting(None, "clip gradients' global norm", above=0)
   precision: str = _setting("float32", "compute dtype; parameters and optimizer state stay "
                             "float32", choices=PRECISIONS, sweep=True)
+  frame_stride: int = _setting(FRAME_STRIDE, "keep top-camera frames 0, k, 2k, .. of the 50 "
+                               "(2: the paper's 25; the label is the same at any stride)",
+                               minimum=1, maximum=50, sweep=True)
   max_train_examples: int | None = _setting(None, "use the first N training examples (record "
                                             "order)", minimum=1)
   init_from: str | None = _setting(None, "workdir of a finished run whose final variables "

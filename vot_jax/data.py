@@ -25,6 +25,8 @@ import jax
 import numpy as np
 import tensorflow_datasets as tfds
 
+from vot_jax.config import FRAME_STRIDE
+
 BUILDER = "cloudgripper_push"
 
 
@@ -212,17 +214,20 @@ class _KeepEncoded(tfds.decode.Decoder):
     return serialized
 
 
-def _builder(subset: str, image_size: int, data_dir: str) -> tfds.core.DatasetBuilder:
+def _builder(subset: str, image_size: int, data_dir: str,
+             frame_stride: int = FRAME_STRIDE) -> tfds.core.DatasetBuilder:
   from tfds_cloudgripper import build
 
-  return build.Builder(config=build.make_config(subset, image_size=image_size),
+  config = build.make_config(subset, image_size=image_size, frame_stride=frame_stride)
+  return build.Builder(config=config,
                        data_dir=os.fspath(data_dir), file_format="array_record")
 
 
-def records_name(subset: str, *, image_size: int, data_dir: str) -> str:
+def records_name(subset: str, *, image_size: int, data_dir: str,
+                 frame_stride: int = FRAME_STRIDE) -> str:
   """What prepared records `subset` at `image_size` are: the builder, its config's name
   (which carries the config's settings, the folder map among them) and version."""
-  builder = _builder(subset, image_size, data_dir)
+  builder = _builder(subset, image_size, data_dir, frame_stride)
   return f"{builder.name}/{builder.builder_config.name}:{builder.version}"
 
 
@@ -230,22 +235,26 @@ class NotPreparedError(FileNotFoundError):
   """A sub-dataset the pipeline was asked to open is not prepared in the data dir."""
 
 
-def _prepared_builder(subset: str, image_size: int, data_dir: str) -> tfds.core.DatasetBuilder:
-  builder = _builder(subset, image_size, data_dir)
+def _prepared_builder(subset: str, image_size: int, data_dir: str,
+                      frame_stride: int = FRAME_STRIDE) -> tfds.core.DatasetBuilder:
+  builder = _builder(subset, image_size, data_dir, frame_stride)
   if not builder.is_prepared():
+    stride = "" if frame_stride == FRAME_STRIDE else f" --frame-stride {frame_stride}"
+    at = f"image size {image_size}" + (f", frame stride {frame_stride}" if stride else "")
     raise NotPreparedError(
-        f"{builder.data_path}: {subset} is not prepared at image size {image_size}. Build it "
+        f"{builder.data_path}: {subset} is not prepared at {at}. Build it "
         f"from the raw recordings with `python -m tfds_cloudgripper.build --subset {subset} "
-        f"--image-size {image_size} --data-dir {data_dir} --manual-dir RAW`, or pass "
+        f"--image-size {image_size}{stride} --data-dir {data_dir} --manual-dir RAW`, or pass "
         "--manual-dir RAW to train or evaluate, which build missing data first")
   return builder
 
 
-def build_if_missing(subset: str, *, image_size: int, data_dir: str, manual_dir: str) -> None:
+def build_if_missing(subset: str, *, image_size: int, data_dir: str, manual_dir: str,
+                     frame_stride: int = FRAME_STRIDE) -> None:
   """Builds `subset` at `image_size` in `data_dir` from the raw recordings in `manual_dir`
   unless it is prepared: process 0 builds, the others wait for it. For entry points,
   before they open data; the pipeline itself never builds."""
-  builder = _builder(subset, image_size, data_dir)
+  builder = _builder(subset, image_size, data_dir, frame_stride)
   if builder.is_prepared():
     return
   if jax.process_index() == 0:
@@ -259,31 +268,31 @@ def build_if_missing(subset: str, *, image_size: int, data_dir: str, manual_dir:
 
 
 def open_split(subset: str, split: str, *, image_size: int, data_dir: str,
-               decode_bottom_video: bool = False) -> Any:
+               frame_stride: int = FRAME_STRIDE, decode_bottom_video: bool = False) -> Any:
   """A random-access source of `subset`'s `split`; NotPreparedError if it is not prepared.
 
   The bottom-camera preview stays JPEG bytes unless asked for (plots want it;
   training never looks at it)."""
   decoders = None if decode_bottom_video else {"bottom_video": _KeepEncoded()}
-  return _prepared_builder(subset, image_size, data_dir).as_data_source(split,
-                                                                         decoders=decoders)
+  return _prepared_builder(subset, image_size, data_dir, frame_stride).as_data_source(
+      split, decoders=decoders)
 
 
 def labels(subset: str, split: str, *, image_size: int, data_dir: str,
-           max_examples: int | None = None) -> np.ndarray:
+           frame_stride: int = FRAME_STRIDE, max_examples: int | None = None) -> np.ndarray:
   """(N, 12, 16) float32: the label grids of `split` in record order (the first
   `max_examples`), read without decoding any video."""
   labels_only = {"video": _KeepEncoded(), "bottom_video": _KeepEncoded()}
-  source = _prepared_builder(subset, image_size, data_dir).as_data_source(
+  source = _prepared_builder(subset, image_size, data_dir, frame_stride).as_data_source(
       split, decoders=labels_only)
   n = num_train_examples(source, max_examples)
   return np.stack([np.asarray(source[i]["label"], np.float32) for i in range(n)])
 
 
 def label_mean(subset: str, *, image_size: int, data_dir: str,
-               max_examples: int | None = None) -> np.ndarray:
+               frame_stride: int = FRAME_STRIDE, max_examples: int | None = None) -> np.ndarray:
   """(12, 16) float32: the mean label grid of the training examples a run uses (the
   first `max_examples` in record order), read without decoding any video."""
   grids = labels(subset, "train", image_size=image_size, data_dir=data_dir,
-                 max_examples=max_examples)
+                 frame_stride=frame_stride, max_examples=max_examples)
   return grids.mean(axis=0, dtype=np.float64).astype(np.float32)

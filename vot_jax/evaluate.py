@@ -170,13 +170,19 @@ def load_trained(workdir: str | os.PathLike,
   return model, checkpoint.restore_variables(run.variables_dir, target), config
 
 
+def frame_stride(config: dict[str, Any]) -> int:
+  """The frame stride a run was trained at, so it is evaluated on the same frames (runs
+  saved before the setting existed used the paper's)."""
+  return int(config.get("frame_stride", config_lib.FRAME_STRIDE))
+
+
 def train_label_mean(run: RunDir, config: dict[str, Any], image_size: int) -> np.ndarray:
   """The run's training mean label grid: saved by training, else (e.g. imported weights)
   computed from its config's subset and training-example count, then saved."""
   grid = run.read_label_mean()
   if grid is None:
     grid = data.label_mean(config["subset"], image_size=image_size,
-                           data_dir=config["data_dir"],
+                           data_dir=config["data_dir"], frame_stride=frame_stride(config),
                            max_examples=config.get("max_train_examples"))
     if jax.process_index() == 0:
       run.write_label_mean(grid)
@@ -197,9 +203,10 @@ def evaluate_workdir(workdir: str, subset: str, *, data_dir: str, manual_dir: st
     needed = [subset] if run.read_label_mean() is not None else [subset, config["subset"]]
     for name in dict.fromkeys(needed):
       data.build_if_missing(name, image_size=model.image_size, data_dir=data_dir,
-                            manual_dir=manual_dir)
+                            manual_dir=manual_dir, frame_stride=frame_stride(config))
   batch = batch_size or eval_batch_size(config["batch_size"], mesh)
-  source = data.open_split(subset, "test", image_size=model.image_size, data_dir=data_dir)
+  source = data.open_split(subset, "test", image_size=model.image_size, data_dir=data_dir,
+                           frame_stride=frame_stride(config))
   train_mean = train_label_mean(run, {**config, "data_dir": data_dir}, model.image_size)
   result = evaluate(model, variables, source, batch, mesh, train_mean=train_mean,
                     workers=workers, progress=progress)

@@ -34,6 +34,7 @@ import jax
 from tfds_cloudgripper.cli import quiet_tfds_notices
 from tfds_cloudgripper.progress import Progress
 from vot_jax import cells, data, evaluate, fsutil, parallel, report
+from vot_jax.config import FRAME_STRIDE
 from vot_jax.models import create_model
 from vot_jax.programs import ProgramCache
 from vot_jax.rundir import RunDir
@@ -124,7 +125,8 @@ def _derived(spec: Spec, layout: Layout) -> cells.Derived:
       settings = {f.name: repr(getattr(model, f.name)) for f in dataclasses.fields(model)
                   if f.name not in ("parent", "name")}
       memo[variant, subset] = {"model": settings, "records": data.records_name(
-          subset, image_size=model.image_size, data_dir=str(layout.data_dir))}
+          subset, image_size=model.image_size, data_dir=str(layout.data_dir),
+          frame_stride=spec.training["frame_stride"])}
     return memo[variant, subset]
 
   return derived
@@ -300,7 +302,9 @@ def _prediction_plots(records: list[dict], layout: Layout, plots_dir: Path,
     saved = RunDir(layout.cell_dir(r["train_cell"])).load_eval_arrays(r["test"])
     # Evaluation runs in record order, so row i of the npz is record i of the split.
     source = data.open_split(r["test"], "test", image_size=r["image_size"],
-                             data_dir=str(layout.data_dir), decode_bottom_video=True)
+                             data_dir=str(layout.data_dir),
+                             frame_stride=r.get("frame_stride", FRAME_STRIDE),
+                             decode_bottom_video=True)
     examples = []
     for i in range(min(per_plot, len(saved["id"]))):
       example = source[i]
@@ -331,12 +335,12 @@ def enable_compilation_cache(path: Path) -> None:
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def _prepared(layout: Layout, subset: str, image_size: int) -> None:
+def _prepared(layout: Layout, subset: str, image_size: int, frame_stride: int) -> None:
   """The sweep's data step before a cell opens a subset: builds its records once, whichever
   process gets there first."""
-  with layout.lock(f"data-{subset}-{image_size}").held():
+  with layout.lock(f"data-{subset}-{image_size}-{frame_stride}").held():
     data.build_if_missing(subset, image_size=image_size, data_dir=str(layout.data_dir),
-                          manual_dir=str(layout.manual_dir))
+                          manual_dir=str(layout.manual_dir), frame_stride=frame_stride)
 
 
 def claim_cell(layout: Layout, cell: TrainCell, identity: dict) -> str | None:
@@ -367,7 +371,7 @@ def run_train_cell(spec: Spec, cell: TrainCell, layout: Layout,
   if RunDir(cell_dir).finished():
     return sum(run["seconds"] for run in timing["runs"])
   model = create_model(cell.variant, spec.preset)
-  _prepared(layout, cell.subset, model.image_size)
+  _prepared(layout, cell.subset, model.image_size, spec.training["frame_stride"])
   config = cells.train_config(
       spec, cell, workdir=str(cell_dir), data_dir=str(layout.data_dir),
       manual_dir=str(layout.manual_dir),
@@ -397,9 +401,10 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
     start = time.time()
     saved = run.read_eval(e.test)
     if saved is None or e.test != cell.subset:  # training already evaluated its own subset
-      _prepared(layout, e.test, model.image_size)
+      _prepared(layout, e.test, model.image_size, spec.training["frame_stride"])
       source = data.open_split(e.test, "test", image_size=model.image_size,
-                               data_dir=str(layout.data_dir))
+                               data_dir=str(layout.data_dir),
+                               frame_stride=spec.training["frame_stride"])
       batch = evaluate.eval_batch_size(spec.training["batch_size"], mesh)
       ev = evaluate.evaluate(model, variables, source, batch, mesh, train_mean=train_mean,
                              workers=spec.training["workers"], programs=programs)
@@ -418,7 +423,8 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
         # Relative to the sweep's workdir, so the whole tree can be moved.
         "checkpoint": str(run.variables_dir.relative_to(layout.workdir)),
         "predictions": str(run.eval_file(e.test, ".npz").relative_to(layout.workdir)),
-        "image_size": model.image_size, "steps": result["steps"],
+        "image_size": model.image_size, "frame_stride": spec.training["frame_stride"],
+        "steps": result["steps"],
         "num_train_examples": result["num_train_examples"],
         "params_sha256": result["params_sha256"], "devices": result["devices"],
         "train_seconds": round(train_seconds, 2),

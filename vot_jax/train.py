@@ -230,7 +230,7 @@ def _setup(config: TrainConfig) -> _Setup:
   run = prepare_workdir(config)
   model = create_model(config.variant, config.preset, dtype=config.precision)
   sources = [data.open_split(config.subset, split, image_size=model.image_size,
-                             data_dir=config.data_dir)
+                             data_dir=config.data_dir, frame_stride=config.frame_stride)
              for split in ("train", "test")]
   num_train = data.num_train_examples(sources[0], config.max_train_examples)
   steps_per_epoch = data.steps_per_epoch(num_train, config.batch_size)

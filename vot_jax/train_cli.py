@@ -40,7 +40,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if config.manual_dir is not None:  # the command builds missing data; train() only opens it
       image_size = create_model(config.variant, config.preset).image_size
       data.build_if_missing(config.subset, image_size=image_size, data_dir=config.data_dir,
-                            manual_dir=config.manual_dir)
+                            manual_dir=config.manual_dir, frame_stride=config.frame_stride)
     result = train.train(config)
   except (train.NonFiniteLossError, WorkdirMismatchError, ValueError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
