@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from vot_jax import data, evaluate, parallel
+from vot_jax.rundir import RunDir
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +52,19 @@ def test_evaluate_cli_matches_the_training_run(trained, capsys):
   assert saved["pred"].shape == saved["label"].shape == (5, 12, 16)
   assert list(saved["id"]) == sorted(saved["id"], key=lambda s: int(s.split("_")[-1][:-4]))
   np.testing.assert_allclose(saved["error"].mean(), line["pe"], rtol=1e-5)
+
+
+def test_a_run_is_evaluated_on_the_frames_it_trained_on(mini, tmp_path):
+  # Trained on frames 0 and 25 of the 50 (records built at that stride by the command);
+  # evaluation must read those records, not the paper stride's that sit beside them.
+  result = mini.train_result(tmp_path / "run", "--frame-stride", "25", "--epochs", "1")
+  assert RunDir(tmp_path / "run").read_config()["frame_stride"] == 25
+  source = data.open_split("ball_single", "test", image_size=64, data_dir=str(mini.data),
+                           frame_stride=25)
+  assert np.asarray(source[0]["video"]).shape[0] == 2
+  line = evaluate.evaluate_workdir(str(tmp_path / "run"), "ball_single",
+                                   data_dir=str(mini.data))
+  assert line["pe"] == pytest.approx(result["pe"], rel=1e-6)
 
 
 def test_every_test_video_counts_once_whatever_the_batch(trained):
