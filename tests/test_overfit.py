@@ -7,9 +7,10 @@ then the PE in eval mode on the same videos, which must fall below 10% of the
 PE of predicting their mean grid. A model that ignores its input, a label
 misaligned with its video or a broken gradient cannot get there.
 
-Each video keeps frames 0, 8, 16 and 24 of its 25: the label is the whole
-trajectory's, so the model still has to tie what it sees to the grid, and the
-steps stay cheap.
+Each video keeps its first and last frames (0 and 24 of 25): the label is the
+whole trajectory's, so the model still has to tie what it sees to the grid, and
+the steps stay cheap. Measured on the idle 2-core machine: MaxViT gets there in
+90 steps, 54 s with its compiles; Swin in 90 steps, 38 s.
 """
 
 from __future__ import annotations
@@ -24,13 +25,15 @@ from vot_jax.config import VARIANTS, TrainConfig
 from vot_jax.models import create_model
 
 VIDEOS = 8
-FRAMES = slice(0, None, 8)
-MAX_STEPS = 500
+FRAMES = slice(0, None, 24)
+MAX_STEPS = 400
+EVAL_EVERY = 10
 TARGET = 0.10  # training-set PE / PE of the training-mean grid
 # Adam's learning rate, and gradient clipping, per variant. Swin, whose raw-pixel patch
 # embedding makes its activations ~100x larger, needs a lower rate, as in the paper (1e-5
 # against 1e-4): at 3e-3 its training PE hovered at 0.86-1.1 of the constant for 400 steps;
-# at 1e-3 with clipping it reached 0.078 at step 400 (bench/RESULTS.md).
+# at 1e-3 with clipping it reached 0.078 at step 400 (bench/RESULTS.md; both measured with
+# the earlier 32-wide tiny preset, whose rates these stay).
 RECIPE = {"maxvit": (3e-3, None), "maxvit2": (3e-3, None), "maxvit2_ref": (3e-3, None),
           "swin": (1e-3, 1.0)}
 
@@ -67,9 +70,10 @@ def test_tiny_preset_memorises_eight_videos(variant, memorise_set, tmp_path):
   ratios = []
   for i in range(1, MAX_STEPS + 1):
     state, _ = step(state, batch)
-    if i % 25 == 0:
+    if i % EVAL_EVERY == 0:
       pe = float(evaluate.prediction_error(predict(state.variables(), batch["video"]), labels))
       ratios.append(round(pe / baseline, 3))
       if ratios[-1] < TARGET:
         break
-  assert ratios[-1] < TARGET, f"{variant}: training-set PE / baseline every 25 steps: {ratios}"
+  assert ratios[-1] < TARGET, (
+      f"{variant}: training-set PE / baseline every {EVAL_EVERY} steps: {ratios}")
