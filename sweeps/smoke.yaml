@@ -1,6 +1,6 @@
 # The paper's tables and curves at toy scale, on simulated recordings with the
 # tiny preset: every cell of Table I, Table II and Fig. 5 for VOT-MaxViT.
-# `make demo` runs it (about 12 minutes on 2 cores); the report lands in
+# `make demo` runs it (about 5 minutes on 2 cores); the report lands in
 # runs/smoke/report.md.
 name: smoke
 data:
@@ -25,6 +25,7 @@ training:
   seed: 0
   checkpoint_every: 50
   eval_every: 1  # a test PE after every epoch: the report's learning curves
+  frame_stride: 8  # frames 0, 8, .., 48 of the 50: 7 per video, as bench/learning.py
 experiments:
   train:
     - name: scratch
