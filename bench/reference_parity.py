@@ -48,7 +48,12 @@ import numpy as np
 from machine import cpu_description
 
 from vot_jax.models import create_model
-from vot_jax.models.import_torch import export_torch, import_torch, random_variables
+from vot_jax.models.import_torch import (
+  REFERENCE_ARCHITECTURE,
+  export_torch,
+  import_torch,
+  random_variables,
+)
 
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
 SECTION = "## Reference PyTorch side by side (issue 14)"
@@ -64,15 +69,17 @@ _SWIN = {"hidden_dim": 96, "layers": (2, 2, 6, 2), "heads": (3, 6, 12, 24), "cha
 _VTN = {"depth": 2, "heads": 8, "dim_head": 64, "min_match_ratio": 0.9, "max_distance": 0.5}
 PAPER = {"maxvit": _MAXVIT, "maxvit2": _MAXVIT, "swin": _SWIN}
 
-# Small models for the test fixture: the reference at this project's tiny sizes (its Swin has
-# four stages; its temporal attention always uses heads of 64), and the matching overrides.
+# Small models for the test fixture: the reference at small sizes (its Swin has four stages;
+# its temporal attention always uses heads of 64), and the matching overrides of the tiny
+# preset, built with the reference's architecture (import_torch.REFERENCE_ARCHITECTURE).
 SMALL = {
   "maxvit": ({**_MAXVIT, "dim_conv_stem": 16, "dim": 16, "dim_head": 8, "depth": (1, 2),
-              "window_size": 4}, {"depths": (1, 2), "temporal_dim_head": 64}, 64),
+              "window_size": 4},
+             {"dims": (16, 32), "depths": (1, 2), "dropout": 0.1, "temporal_dim_head": 64}, 64),
   "swin": ({**_SWIN, "hidden_dim": 16, "layers": (2, 2, 2, 2), "heads": (1, 2, 2, 4),
             "head_dim": 8, "window_size": 4},
-           {"depths": (2, 2, 2, 2), "heads": (1, 2, 2, 4), "downscaling": (4, 2, 2, 2),
-            "image_size": 128, "temporal_dim_head": 64}, 128),
+           {"embed_dim": 16, "depths": (2, 2, 2, 2), "heads": (1, 2, 2, 4),
+            "downscaling": (4, 2, 2, 2), "image_size": 128, "temporal_dim_head": 64}, 128),
 }
 SMALL["maxvit2"] = SMALL["maxvit"]
 
@@ -267,7 +274,7 @@ def write_fixture(vot: types.ModuleType, path: Path, seed: int) -> None:
     fixture["paper_shapes"][variant] = {k: list(v.shape) for k, v in ref.state_dict().items()}
     vit_args, overrides, size = SMALL[variant]
     project = "maxvit2_ref" if variant == "maxvit2" else variant
-    model = create_model(project, "tiny", **overrides)
+    model = create_model(project, "tiny", **REFERENCE_ARCHITECTURE, **overrides)
     ref = build_reference(vot, variant, vit_args)
     ref.load_state_dict({k: torch.from_numpy(np.array(v))
                          for k, v in export_torch(model, random_variables(model, seed)).items()},

@@ -20,7 +20,7 @@ import numpy as np
 
 from vot_jax import checkpoint
 from vot_jax.config import PRESETS, TrainConfig
-from vot_jax.models import VOT
+from vot_jax.models import VOT, create_model
 from vot_jax.models.import_torch import IMPORT_VARIANTS, import_torch
 from vot_jax.rundir import RunDir
 
@@ -53,6 +53,12 @@ def write_workdir(workdir: str, model: VOT, variables: Any, *, preset: str, subs
                   source: str, overwrite: bool = False) -> None:
   """A finished-run workdir (config.json, variables/) holding imported weights."""
   run = RunDir(workdir)
+  preset_model = create_model(model.variant, preset)
+  if preset_model != model:
+    raise ValueError(f"the {preset} preset's {model.variant} is not the model these weights "
+                     "were imported into (the reference's architecture at the preset's sizes), "
+                     f"so an evaluation of {workdir} would build another model; import at "
+                     "--preset paper, the reference's own sizes")
   if run.holds_a_run() and not overwrite:
     raise ValueError(f"{workdir} already holds a run; use another --workdir or --overwrite")
   config = TrainConfig(workdir=workdir, variant=model.variant, preset=preset, subset=subset,
