@@ -99,4 +99,5 @@ def test_models_summary_lists_every_parameter_and_the_total(capsys):
   out = capsys.readouterr().out
   params = abstract_variables(create_model("swin", "tiny"))["params"]
   assert f"Total: {count_params(params):,}" in out
-  assert "| transformer/layer1_mlp/fc2/kernel " in out and "(128, 32)" in out
+  width = create_model("swin", "tiny").spatial.out_dim
+  assert "| transformer/layer1_mlp/fc2/kernel " in out and f"({4 * width}, {width})" in out
