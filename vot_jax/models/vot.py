@@ -127,10 +127,11 @@ _TEMPORAL_TINY = TemporalConfig(depth=2, heads=8, dim_head=8)
 # - the last stage is 96 wide: the head is linear on the pooled token, and no linear map from
 #   32 numbers to the 192 cells gets below 0.5 of the train-mean constant's PE even when the
 #   32 numbers are chosen knowing the label (96: 0.03; bench/label_bounds.py);
-# - the position of a small object reaches the tokens: coordinates joined to the encoder map,
-#   softmax TokenLearner pooling, a LayerNorm on the tokens (without it, the frame embedding
-#   is ~20x the tokens, and videos differ by 0.2% of the pooled vector at init, 2.7% with it);
-# - no dropout: a few thousand videos are memorised long before dropout would matter.
+# - coordinates joined to the encoder map, softmax TokenLearner pooling and a LayerNorm on the
+#   tokens (without it the frame embedding is ~20x the tokens) were in the first recipe that
+#   beat the constant, but are not shown to help: in an ablation, the width and no dropout
+#   alone learned faster (0.83 vs 0.87 of the constant at 1200 steps, one seed; RESULTS);
+# - no dropout.
 # The input stays the reference's raw 0..255 pixels.
 _MAXVIT_TINY = MaxViTConfig(stem_dim=16, dims=(16, 96), depths=(1, 1), dim_head=8, window=4,
                             dropout=0.0)
