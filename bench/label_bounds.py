@@ -26,25 +26,20 @@ import numpy as np
 from machine import cpu_description
 
 from tfds_cloudgripper import labels as labels_lib
-from vot_jax import data
+from vot_jax import data, evaluate
 
 
 def pe(prediction: np.ndarray, label: np.ndarray) -> float:
-  """The paper's PE over a set of grids."""
-  return float(np.mean((255.0 * prediction - 255.0 * label) ** 2))
+  return float(evaluate.prediction_error(prediction, label))
 
 
 def rank_bounds(train: np.ndarray, test: np.ndarray, ranks: tuple[int, ...]) -> dict[int, float]:
   """rank k -> PE of the best rank-k affine reconstruction of `test` from `train`'s
   principal directions."""
-  flat, mean = train.reshape(len(train), -1), train.reshape(len(train), -1).mean(0)
+  flat, want = train.reshape(len(train), -1), test.reshape(len(test), -1)
+  mean = flat.mean(0)
   _, _, directions = np.linalg.svd(flat - mean, full_matrices=False)
-  centred = test.reshape(len(test), -1) - mean
-  out = {}
-  for k in ranks:
-    basis = directions[:k]
-    out[k] = pe(centred @ basis.T @ basis + mean, test.reshape(len(test), -1))
-  return out
+  return {k: pe((want - mean) @ directions[:k].T @ directions[:k] + mean, want) for k in ranks}
 
 
 def blurred(test: np.ndarray, sigma: float) -> float:

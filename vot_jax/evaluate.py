@@ -199,14 +199,14 @@ def evaluate_workdir(workdir: str, subset: str, *, data_dir: str, manual_dir: st
   mesh = parallel.make_mesh()
   model, variables, config = load_trained(workdir, mesh)
   run = RunDir(workdir)
+  records = {"image_size": model.image_size, "data_dir": data_dir,
+             "frame_stride": frame_stride(config)}
   if manual_dir is not None:
     needed = [subset] if run.read_label_mean() is not None else [subset, config["subset"]]
     for name in dict.fromkeys(needed):
-      data.build_if_missing(name, image_size=model.image_size, data_dir=data_dir,
-                            manual_dir=manual_dir, frame_stride=frame_stride(config))
+      data.build_if_missing(name, manual_dir=manual_dir, **records)
   batch = batch_size or eval_batch_size(config["batch_size"], mesh)
-  source = data.open_split(subset, "test", image_size=model.image_size, data_dir=data_dir,
-                           frame_stride=frame_stride(config))
+  source = data.open_split(subset, "test", **records)
   train_mean = train_label_mean(run, {**config, "data_dir": data_dir}, model.image_size)
   result = evaluate(model, variables, source, batch, mesh, train_mean=train_mean,
                     workers=workers, progress=progress)
