@@ -2,10 +2,11 @@
 
 Built once per test session: a simulated mini raw tree (ball_single and
 ball_double, 16 train and 5 test recordings each, 64x36 top frames), a data dir
-with ball_single's records at the tiny preset's 64 px, a subprocess environment
-whose persistent compilation cache every run shares (so only the first run of a
-program compiles it), and one finished tiny training run. ball_double is left
-unbuilt, for the tests that build data on demand.
+with ball_single's records at the tiny preset's 64 px and every 8th frame (7 of
+the 50: a quarter of the paper stride's cost per step), one persistent
+compilation cache that the test process and every subprocess share (so only the
+first run of a program compiles it), and one finished tiny training run.
+ball_double is left unbuilt, for the tests that build data on demand.
 """
 
 from __future__ import annotations
@@ -19,11 +20,13 @@ from pathlib import Path
 
 import pytest
 
+# The frame stride of the mini records.
+MINI_STRIDE = 8
 # The tiny run every training test starts from: tiny Swin, 2 epochs of 4 steps, a test PE
 # after each epoch (so a kill can land in an evaluation too).
 TINY_RUN = ("--model", "swin", "--preset", "tiny", "--subset", "ball_single", "--epochs", "2",
             "--batch-size", "4", "--checkpoint-every", "2", "--log-every", "1", "--eval-every",
-            "1", "--no-progress")
+            "1", "--frame-stride", str(MINI_STRIDE), "--no-progress")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,11 +56,22 @@ class Mini:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compilation_cache(tmp_path_factory) -> Path:
+  """One persistent compilation cache for the whole session, this process's included: many
+  tests compile the same tiny programs, in process and in subprocesses."""
+  import jax
+
+  path = tmp_path_factory.mktemp("jax_cache")
+  jax.config.update("jax_compilation_cache_dir", str(path))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  return path
+
+
 @pytest.fixture(scope="session")
-def cpu_env(tmp_path_factory) -> dict[str, str]:
-  """Environment for subprocesses: CPU only, one device, one shared compilation cache."""
-  env = dict(os.environ, JAX_PLATFORMS="cpu",
-             JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
+def cpu_env(compilation_cache) -> dict[str, str]:
+  """Environment for subprocesses: CPU only, one device, the session's compilation cache."""
+  env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(compilation_cache),
              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
   env.pop("XLA_FLAGS", None)
   return env
@@ -74,7 +88,7 @@ def mini(tmp_path_factory, cpu_env) -> Mini:
                    n_test=5, seed=0, top_size=(64, 36), bottom_size=(160, 120), progress=False)
   records = tmp_path_factory.mktemp("mini_records")
   data.build_if_missing("ball_single", image_size=64, data_dir=str(records),
-                        manual_dir=str(raw))
+                        manual_dir=str(raw), frame_stride=MINI_STRIDE)
   return Mini(raw, records, cpu_env)
 
 

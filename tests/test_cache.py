@@ -16,6 +16,7 @@ import time
 import jax
 import numpy as np
 import pytest
+from conftest import MINI_STRIDE
 
 from vot_jax import cache, data, parallel, train, train_cli
 from vot_jax.config import TrainConfig
@@ -90,12 +91,15 @@ def test_a_split_that_does_not_fit_stops_before_decoding(mini, tmp_path, monkeyp
   w = tmp_path / "small"
   args = train_cli.build_parser().parse_args(mini.train_args(w, "--cache", "device")[3:])
   config = dataclasses.replace(TrainConfig(**vars(args)), workdir=str(w))
-  monkeypatch.setattr(cache, "free_device_bytes", lambda mesh: 8 * 2**20)  # 8 MiB free
+  monkeypatch.setattr(cache, "free_device_bytes", lambda mesh: 2**20)  # 1 MiB free
   decoded = []
   monkeypatch.setattr(cache, "decode_rows", lambda *a, **k: decoded.append(1))
   with pytest.raises(cache.CacheDoesNotFitError) as e:
     train.train(config)
-  # 16 videos of 25 x 64 x 64 x 3 bytes and 12 x 16 float32 labels, on one device.
-  assert f"needs 5 MiB per device ({16 * (25 * 64 * 64 * 3 + 12 * 16 * 4):,} bytes)" in str(e.value)
-  assert "only 8 MiB (8,388,608 bytes) is free" in str(e.value) and "--cache none (streaming)" in str(e.value)
+  # 16 videos of 7 x 64 x 64 x 3 bytes and 12 x 16 float32 labels, on one device.
+  frames = len(range(0, 50, MINI_STRIDE))
+  needed = 16 * (frames * 64 * 64 * 3 + 12 * 16 * 4)
+  assert f"needs 1 MiB per device ({needed:,} bytes)" in str(e.value)
+  assert "only 1 MiB (1,048,576 bytes) is free" in str(e.value)
+  assert "--cache none (streaming)" in str(e.value)
   assert not decoded and not list((w / "checkpoints").glob("[0-9]*"))

@@ -7,7 +7,7 @@ then the PE in eval mode on the same videos, which must fall below 10% of the
 PE of predicting their mean grid. A model that ignores its input, a label
 misaligned with its video or a broken gradient cannot get there.
 
-Each video keeps its first and last frames (0 and 24 of 25): the label is the
+Each video keeps its first and last frames (0 and 48 of the 50): the label is the
 whole trajectory's, so the model still has to tie what it sees to the grid, and
 the steps stay cheap. Measured on the idle 2-core machine: MaxViT gets there in
 90 steps, 54 s with its compiles; Swin in 90 steps, 38 s.
@@ -19,13 +19,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import MINI_STRIDE
 
 from vot_jax import data, evaluate, parallel, train
 from vot_jax.config import VARIANTS, TrainConfig
 from vot_jax.models import create_model
 
 VIDEOS = 8
-FRAMES = slice(0, None, 24)
+FRAMES = slice(0, None, 6)  # of the mini records' 7 (every 8th frame): frames 0 and 48
 MAX_STEPS = 400
 EVAL_EVERY = 10
 TARGET = 0.10  # training-set PE / PE of the training-mean grid
@@ -40,7 +41,8 @@ RECIPE = {"maxvit": (3e-3, None), "maxvit2": (3e-3, None), "maxvit2_ref": (3e-3,
 
 @pytest.fixture(scope="module")
 def memorise_set(mini) -> dict[str, np.ndarray]:
-  source = data.open_split("ball_single", "train", image_size=64, data_dir=str(mini.data))
+  source = data.open_split("ball_single", "train", image_size=64, data_dir=str(mini.data),
+                           frame_stride=MINI_STRIDE)
   examples = [source[i] for i in range(VIDEOS)]
   return {"video": np.stack([np.asarray(e["video"])[FRAMES] for e in examples]),
           "label": np.stack([np.asarray(e["label"], np.float32) for e in examples])}

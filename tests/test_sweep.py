@@ -37,7 +37,8 @@ SPEC = {
     },
   },
   "models": {"preset": "tiny", "variants": {"maxvit": {"lr": 1e-3}}},
-  "training": {"epochs": 1, "batch_size": 4, "checkpoint_every": 1},
+  # Every 8th frame: 7 per video, a quarter of the paper stride's cost per step.
+  "training": {"epochs": 1, "batch_size": 4, "checkpoint_every": 1, "frame_stride": 8},
   "experiments": {
     "train": [
       {"name": "scratch", "subsets": ["ball_single", "ball_double"]},

@@ -20,6 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from conftest import MINI_STRIDE
 
 from vot_jax import checkpoint, train, train_cli
 from vot_jax.config import TrainConfig
@@ -377,5 +378,6 @@ def test_the_command_builds_missing_data_and_train_only_opens_it(mini, tmp_path,
   trained = []
   monkeypatch.setattr(train, "train", lambda config: trained.append(config) or {})
   assert train_cli.main(argv) == 0
-  assert len(data.open_split("ball_single", "train", image_size=64, data_dir=str(data_dir))) == 16
+  assert len(data.open_split("ball_single", "train", image_size=64, data_dir=str(data_dir),
+                             frame_stride=MINI_STRIDE)) == 16
   assert trained[0].data_dir == str(data_dir)
