@@ -152,11 +152,18 @@ def model_from_config(config: dict[str, Any]) -> Any:
   return create_model(config["variant"], config["preset"], dtype=config["precision"])
 
 
-def load_trained(workdir: str | os.PathLike,
-                 mesh: jax.sharding.Mesh | None = None) -> tuple[Any, Any, dict[str, Any]]:
-  """(model, variables, config) of a finished training run, variables replicated on `mesh`."""
+def variable_shapes(model: Any, programs: ProgramCache | None = None) -> Any:
+  """`models.abstract_variables(model)`, traced once per model in `programs` (tracing the
+  model is most of what loading a tiny run costs)."""
   from vot_jax.models import abstract_variables
 
+  programs = ProgramCache() if programs is None else programs
+  return programs.get(("variable_shapes", model_key(model)), lambda: abstract_variables(model))
+
+
+def load_trained(workdir: str | os.PathLike, mesh: jax.sharding.Mesh | None = None,
+                 programs: ProgramCache | None = None) -> tuple[Any, Any, dict[str, Any]]:
+  """(model, variables, config) of a finished training run, variables replicated on `mesh`."""
   run = RunDir(workdir)
   config = run.read_config()
   if not run.variables_dir.is_dir():
@@ -166,7 +173,7 @@ def load_trained(workdir: str | os.PathLike,
   model = model_from_config(config)
   sharding = parallel.replicated(mesh)
   target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
-                        abstract_variables(model))
+                        variable_shapes(model, programs))
   return model, checkpoint.restore_variables(run.variables_dir, target), config
 
 

@@ -394,7 +394,7 @@ def run_eval_cells(spec: Spec, cell: TrainCell, evals: Sequence[EvalCell], layou
   run = RunDir(layout.cell_dir(cell))
   result = run.read_result()
   mesh = parallel.make_mesh()
-  model, variables, config = evaluate.load_trained(run.path, mesh)
+  model, variables, config = evaluate.load_trained(run.path, mesh, programs)
   train_mean = evaluate.train_label_mean(run, {**config, "data_dir": str(layout.data_dir)},
                                          model.image_size)
   for e in evals:

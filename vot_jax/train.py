@@ -244,29 +244,30 @@ def _setup(config: TrainConfig) -> _Setup:
                 schedule, make_optimizer(config, schedule), train_mean)
 
 
-def _load_init_variables(workdir: str, model: Any) -> Any:
+def _load_init_variables(workdir: str, model: Any, programs: ProgramCache | None = None) -> Any:
   """Final variables of the run in `workdir`, checked against `model`'s shapes."""
-  from vot_jax.models import abstract_variables
-
-  other, variables, config = evaluate.load_trained(workdir)
-  want = jax.tree.map(lambda x: (x.shape, x.dtype), abstract_variables(model))
-  got = jax.tree.map(lambda x: (x.shape, x.dtype), abstract_variables(other))
+  programs = ProgramCache() if programs is None else programs
+  other, variables, config = evaluate.load_trained(workdir, programs=programs)
+  want = jax.tree.map(lambda x: (x.shape, x.dtype), evaluate.variable_shapes(model, programs))
+  got = jax.tree.map(lambda x: (x.shape, x.dtype), evaluate.variable_shapes(other, programs))
   if want != got:
     raise ValueError(f"--init-from {workdir}: its model ({config['variant']}, "
                      f"{config['preset']}) does not match this one ({model.variant})")
   return variables
 
 
-def _start_state(s: _Setup, mgr: Any, programs: ProgramCache) -> tuple[TrainState, int]:
+def _start_state(s: _Setup, mgr: Any, abstract: TrainState,
+                 programs: ProgramCache) -> tuple[TrainState, int]:
   """The latest checkpoint's state (checked against the data), or a fresh one."""
   start = mgr.latest_step() or 0
   if not start:
-    init = _load_init_variables(s.config.init_from, s.model) if s.config.init_from else None
+    init = (_load_init_variables(s.config.init_from, s.model, programs) if s.config.init_from
+            else None)
     return init_state(s.model, s.optimizer, s.config.seed, s.mesh, init, programs), 0
   if start > s.total_steps:
     raise ValueError(f"{s.run.path}: checkpoint at step {start} is past this run's "
                      f"{s.total_steps} steps (epochs={s.config.epochs})")
-  state, data_state = checkpoint.restore(mgr, start, abstract_state(s.model, s.optimizer, s.mesh))
+  state, data_state = checkpoint.restore(mgr, start, abstract)
   if data_state != s.data_state(start):
     raise ValueError(f"{s.run.path}: checkpoint {start} is at {data_state}, expected "
                      f"{s.data_state(start)}; was the dataset rebuilt with another size?")
@@ -315,7 +316,7 @@ class _Log:
           "then rerun with --overwrite or another --workdir")
 
 
-def _cached_split(s: _Setup, step_fn: Callable, programs: ProgramCache,
+def _cached_split(s: _Setup, step_fn: Callable, abstract: TrainState, programs: ProgramCache,
                   key: tuple) -> tuple[Callable, cache.DeviceCache | cache.HostCache | None]:
   """(the step to run, the resident training split or None when streaming).
 
@@ -336,7 +337,7 @@ def _cached_split(s: _Setup, step_fn: Callable, programs: ProgramCache,
            for k, (shape, dtype) in shapes.items()}
   compiled = programs.get(
       ("compiled", key, tuple((k, v.shape) for k, v in batch.items())),
-      lambda: step_fn.lower(abstract_state(s.model, s.optimizer, s.mesh), batch).compile())
+      lambda: step_fn.lower(abstract, batch).compile())
   rows = cache.rows_per_device(s.num_train, s.mesh.size)
   cache.check_fits(cache_bytes=rows * cache.row_bytes(shapes), step_bytes=cache.step_bytes(compiled),
                    free_bytes=cache.free_device_bytes(s.mesh), where="device",
@@ -412,13 +413,15 @@ def train(config: TrainConfig, programs: ProgramCache | None = None) -> dict[str
       done = s.run.read_result()
       if done is not None and done.get("steps") == s.total_steps:
         return done
-    key = ("step", model_key(s.model), _optimizer_key(config, s.schedule, s.total_steps), s.mesh)
+    depends_on = (model_key(s.model), _optimizer_key(config, s.schedule, s.total_steps), s.mesh)
+    abstract = programs.get(("abstract_state", *depends_on),
+                            lambda: abstract_state(s.model, s.optimizer, s.mesh))
+    key = ("step", *depends_on)
     step_fn = programs.get(key, lambda: jit_train_step(
-        make_train_step(s.model, s.optimizer), abstract_state(s.model, s.optimizer, s.mesh),
-        s.mesh))
+        make_train_step(s.model, s.optimizer), abstract, s.mesh))
     # Before the state exists, so the memory check sees the devices' free memory as is.
-    step_fn, resident = _cached_split(s, step_fn, programs, key)
-    state, start = _start_state(s, mgr, programs)
+    step_fn, resident = _cached_split(s, step_fn, abstract, programs, key)
+    state, start = _start_state(s, mgr, abstract, programs)
     writer = metrics.MetricWriter(s.run.metrics_file, s.run.tensorboard_dir,
                                   resume_step=start, enabled=primary)
     try:
