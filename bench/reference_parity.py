@@ -48,12 +48,7 @@ import numpy as np
 from machine import cpu_description
 
 from vot_jax.models import create_model
-from vot_jax.models.import_torch import (
-  REFERENCE_ARCHITECTURE,
-  export_torch,
-  import_torch,
-  random_variables,
-)
+from vot_jax.models.import_torch import export_torch, import_torch, random_variables
 
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
 SECTION = "## Reference PyTorch side by side (issue 14)"
@@ -71,7 +66,7 @@ PAPER = {"maxvit": _MAXVIT, "maxvit2": _MAXVIT, "swin": _SWIN}
 
 # Small models for the test fixture: the reference at small sizes (its Swin has four stages;
 # its temporal attention always uses heads of 64), and the matching overrides of the tiny
-# preset, built with the reference's architecture (import_torch.REFERENCE_ARCHITECTURE).
+# preset.
 SMALL = {
   "maxvit": ({**_MAXVIT, "dim_conv_stem": 16, "dim": 16, "dim_head": 8, "depth": (1, 2),
               "window_size": 4},
@@ -274,7 +269,7 @@ def write_fixture(vot: types.ModuleType, path: Path, seed: int) -> None:
     fixture["paper_shapes"][variant] = {k: list(v.shape) for k, v in ref.state_dict().items()}
     vit_args, overrides, size = SMALL[variant]
     project = "maxvit2_ref" if variant == "maxvit2" else variant
-    model = create_model(project, "tiny", **REFERENCE_ARCHITECTURE, **overrides)
+    model = create_model(project, "tiny", **overrides)
     ref = build_reference(vot, variant, vit_args)
     ref.load_state_dict({k: torch.from_numpy(np.array(v))
                          for k, v in export_torch(model, random_variables(model, seed)).items()},

@@ -12,11 +12,10 @@ import pytest
 from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import get_subset
 from vot_jax import data, evaluate
-from vot_jax.import_torch_cli import main
+from vot_jax.import_torch_cli import main, write_workdir
 from vot_jax.models import VARIANTS, create_model, export_torch, import_torch
 from vot_jax.models.import_torch import (
   IMPORT_VARIANTS,
-  REFERENCE_ARCHITECTURE,
   random_variables,
   reference_shapes,
   reference_shift_masks,
@@ -39,9 +38,7 @@ def _same(a, b) -> bool:
 
 @functools.cache
 def _tiny(variant):
-  """The reference's architecture at the tiny preset's sizes (the tiny preset's own additions
-  have no reference counterpart)."""
-  model = create_model(variant, "tiny", **REFERENCE_ARCHITECTURE)
+  model = create_model(variant, "tiny")
   return model, random_variables(model, 0)
 
 
@@ -66,7 +63,7 @@ def test_names_and_shapes_are_the_reference_state_dicts(variant):
 def _small(variant):
   small = FIXTURE["small"][variant]
   overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in small["overrides"].items()}
-  model = create_model(IMPORT_VARIANTS[variant], "tiny", **REFERENCE_ARCHITECTURE, **overrides)
+  model = create_model(IMPORT_VARIANTS[variant], "tiny", **overrides)
   state = export_torch(model, random_variables(model, FIXTURE["seed"]))
   s = model.image_size
   video = np.random.default_rng(FIXTURE["seed"]).integers(
@@ -89,7 +86,7 @@ def test_imported_weights_give_the_reference_logits(variant):
   assert got.shape == (1, 12, 16)
   assert _rel(got, want) < 1e-5  # measured 2-8e-7: float32 summation order
   if variant == "maxvit2":  # the corrected MaxViT-2 does not compute what the reference did
-    fixed = create_model("maxvit2", "tiny", **REFERENCE_ARCHITECTURE, **overrides)
+    fixed = create_model("maxvit2", "tiny", **overrides)
     assert _rel(np.asarray(jax.jit(fixed.apply)(variables, video)), want) > 1e-4  # 1.2e-3
 
 
@@ -137,26 +134,21 @@ def test_batch_norm_counts_are_checked_and_ddp_prefixes_dropped():
     import_torch("maxvit", state, "tiny")
 
 
-def test_the_tiny_preset_has_no_reference_counterpart(tmp_path, capsys):
-  with pytest.raises(ValueError, match="no counterpart of map_coords=True"):
-    export_torch(create_model("swin", "tiny"), None)
+def test_a_workdir_is_refused_for_a_model_its_preset_does_not_build(tmp_path):
+  # Evaluation rebuilds the model from the workdir's preset: other sizes would not load.
+  model = create_model("swin", "tiny", embed_dim=16)
+  with pytest.raises(ValueError, match="is not the model these weights were imported into"):
+    write_workdir(str(tmp_path / "w"), model, random_variables(model, 0), preset="tiny",
+                  subset="ball_single", source=__file__)
+  assert not (tmp_path / "w").exists()
+
+
+def test_cli_writes_a_workdir_that_evaluate_runs(tmp_path, capsys):
   model, variables = _tiny("swin")
   np.savez(tmp_path / "sd.npz", **export_torch(model, variables))
-  argv = [str(tmp_path / "sd.npz"), "--variant", "swin", "--preset", "tiny",
-          "--subset", "ball_single", "--workdir", str(tmp_path / "imported")]
-  assert main(argv) == 2
-  assert "import at --preset paper" in capsys.readouterr().err
-  assert not (tmp_path / "imported").exists()
-
-
-@pytest.mark.slow
-def test_cli_writes_a_workdir_that_evaluate_runs(tmp_path, capsys):
-  model = create_model("swin", "paper")
-  variables = random_variables(model, 0)
-  np.savez(tmp_path / "sd.npz", **export_torch(model, variables))
   workdir = tmp_path / "imported"
-  argv = [str(tmp_path / "sd.npz"), "--variant", "swin", "--subset", "ball_single",
-          "--workdir", str(workdir)]
+  argv = [str(tmp_path / "sd.npz"), "--variant", "swin", "--preset", "tiny",
+          "--subset", "ball_single", "--workdir", str(workdir)]
   assert main(argv) == 0
   assert main(argv) == 2  # refuses to replace a run
   assert "already holds a run" in capsys.readouterr().err
@@ -170,7 +162,7 @@ def test_cli_writes_a_workdir_that_evaluate_runs(tmp_path, capsys):
           "--manual-dir", str(raw)]
   assert evaluate.main(argv) == 0
   saved = np.load(workdir / "eval" / "ball_single.npz")
-  source = data.open_split("ball_single", "test", image_size=224, data_dir=str(data_dir))
+  source = data.open_split("ball_single", "test", image_size=64, data_dir=str(data_dir))
   video = np.stack([source[i]["video"] for i in range(2)])
   np.testing.assert_allclose(saved["pred"], jax.jit(model.apply)(variables, video), rtol=1e-5,
                              atol=1e-5)

@@ -3,7 +3,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from vot_jax.models.token_learner import TokenLearner
 
@@ -37,22 +36,3 @@ def test_token_learner_matches_grouped_convolutions():
   assert out.shape == (2, 3, 6)
   want = jax.jit(_grouped_conv_reference)(variables["params"], x)
   np.testing.assert_allclose(out, want, rtol=1e-4, atol=1e-5)
-
-
-def test_softmax_pooling_averages_features_over_the_positions_a_token_scores():
-  tl = TokenLearner(num_tokens=2, ff_mult=2, pooling="softmax")
-  x = jax.random.normal(jax.random.key(0), (2, 4, 5, 6))
-  variables = jax.jit(tl.init)(jax.random.key(1), x)
-  # A convex combination: a map with one feature vector everywhere pools to that vector.
-  same = jnp.broadcast_to(x[:, :1, :1], x.shape)
-  np.testing.assert_allclose(jax.jit(tl.apply)(variables, same), jnp.broadcast_to(
-    x[:, 0, :1], (2, 2, 6)), rtol=1e-5, atol=1e-6)
-  # ... and otherwise lies within the features' range, per channel.
-  out = jax.jit(tl.apply)(variables, x)
-  lo, hi = x.min(axis=(1, 2))[:, None], x.max(axis=(1, 2))[:, None]
-  assert bool(jnp.all((out >= lo - 1e-5) & (out <= hi + 1e-5)))
-
-
-def test_unknown_pooling_is_an_error():
-  with pytest.raises(ValueError, match="pooling must be 'mean' or 'softmax'"):
-    TokenLearner(pooling="max").init(jax.random.key(0), jnp.zeros((1, 2, 2, 4)))

@@ -54,6 +54,7 @@ def test_tiny_shapes_and_fields(variant):
   assert model.dtype == jnp.float32 and model.param_dtype == jnp.float32
   variables = abstract_variables(model)
   assert count_params(variables) < 1_000_000
+  assert model.spatial.out_dim >= 96  # a linear head on fewer dims cannot fit the grid
   assert ("batch_stats" in variables) == variant.startswith("maxvit")
   for t in (1, 25):
     video = jax.ShapeDtypeStruct((2, t, 64, 64, 3), jnp.uint8)
@@ -62,30 +63,6 @@ def test_tiny_shapes_and_fields(variant):
       functools.partial(model.apply, method="temporal_features"), variables, video
     )
     assert feats.shape == (2, t, 8, model.spatial.out_dim)
-
-
-def test_tiny_preset_sees_where_the_object_is_and_the_paper_preset_is_the_reference():
-  # Only the tiny preset joins coordinates to the encoder map, pools tokens by softmax and
-  # normalises them (the paper preset's parameter count is the reference's, tested below).
-  for variant in VARIANTS:
-    tiny, paper = create_model(variant, "tiny"), create_model(variant, "paper")
-    assert (tiny.map_coords, tiny.token_pooling, tiny.token_norm) == (True, "softmax", True)
-    assert (paper.map_coords, paper.token_pooling, paper.token_norm) == (False, "mean", False)
-    assert tiny.spatial.out_dim >= 96  # a linear head on fewer dims cannot fit the grid
-  # The same red square in two places of an otherwise identical video: the tiny preset's
-  # outputs differ at init by much more than the reference pooling's.
-  def moved(model, variables):
-    video = np.full((2, 2, 64, 64, 3), 90, np.uint8)
-    video[0, :, 8:16, 8:16] = (220, 20, 20)
-    video[1, :, 44:52, 40:48] = (220, 20, 20)
-    out = jax.jit(model.apply)(variables, jnp.asarray(video))
-    return float(jnp.abs(out[0] - out[1]).mean())
-
-  model, _, variables, _ = _tiny("maxvit")
-  reference = create_model("maxvit", "tiny", map_coords=False, token_pooling="mean",
-                           token_norm=False)
-  ref_vars = jax.jit(reference.init)({"params": _key(0)}, _video())
-  assert moved(model, variables) > 3 * moved(reference, ref_vars)
 
 
 def test_forward_is_deterministic_and_takes_uint8_or_float():

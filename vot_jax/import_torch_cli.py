@@ -56,9 +56,9 @@ def write_workdir(workdir: str, model: VOT, variables: Any, *, preset: str, subs
   preset_model = create_model(model.variant, preset)
   if preset_model != model:
     raise ValueError(f"the {preset} preset's {model.variant} is not the model these weights "
-                     "were imported into (the reference's architecture at the preset's sizes), "
-                     f"so an evaluation of {workdir} would build another model; import at "
-                     "--preset paper, the reference's own sizes")
+                     f"were imported into, so an evaluation of {workdir} would build another "
+                     "model; import at the preset of the weights' sizes (paper: the reference's "
+                     "own)")
   if run.holds_a_run() and not overwrite:
     raise ValueError(f"{workdir} already holds a run; use another --workdir or --overwrite")
   config = TrainConfig(workdir=workdir, variant=model.variant, preset=preset, subset=subset,

@@ -395,24 +395,6 @@ def reference_shapes(model: VOT) -> dict[str, tuple[int, ...]]:
   return _reference_shapes(params, checked, _project_shapes(model, params))
 
 
-# The reference's VOT has none of the tiny preset's additions (models/vot.py): a model with
-# any of them has no reference state_dict. Imports build models with these values.
-REFERENCE_ARCHITECTURE = {"map_coords": False, "token_pooling": "mean", "token_norm": False}
-
-
-def check_reference_architecture(model: VOT) -> None:
-  """ValueError unless `model` is built as the reference's VOT (see REFERENCE_ARCHITECTURE)."""
-  differs = {k: getattr(model, k) for k, v in REFERENCE_ARCHITECTURE.items()
-             if getattr(model, k) != v}
-  if differs:
-    raise ValueError(
-      f"{model.variant}: the reference's VOT has no counterpart of "
-      + ", ".join(f"{k}={v!r}" for k, v in differs.items())
-      + " (the tiny preset's additions); the reference's weights fit only models with "
-      + ", ".join(f"{k}={v!r}" for k, v in REFERENCE_ARCHITECTURE.items())
-    )
-
-
 def import_torch(
   variant: str, state_dict: Mapping[str, Any], preset: str = "paper", **overrides: Any
 ) -> tuple[VOT, dict[str, Any]]:
@@ -420,13 +402,11 @@ def import_torch(
 
   `variant`: "maxvit", "maxvit2" (imported as `maxvit2_ref`, see the module docstring) or
   "swin"; `preset` and `overrides` as `create_model` (the reference's own models are the
-  "paper" preset), always with the reference's architecture (REFERENCE_ARCHITECTURE). Raises
-  ValueError naming every unknown, missing, misshapen or unacceptable entry of `state_dict`.
+  "paper" preset). Raises ValueError naming every unknown, missing, misshapen or unacceptable entry of `state_dict`.
   """
   if variant not in IMPORT_VARIANTS:
     raise ValueError(f"import_torch: unknown variant {variant!r}; allowed: {list(IMPORT_VARIANTS)}")
-  model = create_model(IMPORT_VARIANTS[variant], preset, **{**REFERENCE_ARCHITECTURE, **overrides})
-  check_reference_architecture(model)
+  model = create_model(IMPORT_VARIANTS[variant], preset, **overrides)
   state = {k: np.asarray(v) for k, v in state_dict.items()}
   if state and all(k.startswith(_DDP_PREFIX) for k in state):
     state = {k[len(_DDP_PREFIX) :]: v for k, v in state.items()}
@@ -461,7 +441,6 @@ def export_torch(model: VOT, variables: Any) -> dict[str, Array]:
   """`variables` of `model` as the reference's state_dict (numpy arrays), inverse of
   `import_torch`. A corrected `maxvit2` exports under the same names, but the reference code
   runs those weights with its grid merge (only `maxvit2_ref` computes the same there)."""
-  check_reference_architecture(model)
   params, checked = _rules(model)
   shapes = _project_shapes(model, params)
   leaves = _leaves(variables)

@@ -1,6 +1,5 @@
 """TokenLearner (v1.1): a per-token MLP scores each position for each output token; each
-output token is the spatial mean of the features weighted by its (unnormalised) scores, or,
-with pooling="softmax", their average under the softmax of its scores over positions."""
+output token is the spatial mean of the features weighted by its (unnormalised) scores."""
 
 import flax.linen as nn
 import jax
@@ -22,16 +21,10 @@ class TokenLearner(nn.Module):
   The reference computes the scores with two grouped 1x1 convolutions over the features
   repeated once per token (groups = num_tokens); here the same weights, one (C -> ff_mult*C
   -> 1) MLP per token, are applied without materialising the repeated input.
-
-  pooling "mean" is the reference's. "softmax" makes each token a convex combination of the
-  features at the positions it scores highest, so a token can carry what sits at one place
-  (the tiny preset's choice: with the reference's pooling, a small object's features are
-  averaged with the whole background's).
   """
 
   num_tokens: int = 8
   ff_mult: int = 2
-  pooling: str = "mean"
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -48,9 +41,4 @@ class TokenLearner(nn.Module):
     hidden = gelu(hidden)
     scores = jnp.einsum("nxgf,gf->nxg", hidden, w2[..., 0].astype(self.dtype))
     scores = scores + b2.astype(self.dtype)
-    if self.pooling == "softmax":
-      weights = jax.nn.softmax(scores.astype(jnp.float32), axis=1).astype(self.dtype)
-      return jnp.einsum("nxc,nxg->ngc", x, weights)
-    if self.pooling != "mean":
-      raise ValueError(f"TokenLearner: pooling must be 'mean' or 'softmax', got {self.pooling!r}")
     return jnp.einsum("nxc,nxg->ngc", x, scores) / (h * w)

@@ -54,12 +54,6 @@ class VOT(nn.Module):
   temporal: TemporalConfig
   num_tokens: int = 8
   token_learner_ff_mult: int = 2
-  # The tiny preset's additions (all off in the paper preset, which is the reference's):
-  # (row, col) coordinates joined to the encoder map, TokenLearner pooling, and a LayerNorm on
-  # the tokens before the frame embedding. See `_CONFIGS` for why.
-  map_coords: bool = False
-  token_pooling: str = "mean"
-  token_norm: bool = False
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -67,12 +61,7 @@ class VOT(nn.Module):
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
     encoder = MaxViT if isinstance(self.spatial, MaxViTConfig) else Swin
     self.encoder = encoder(self.spatial, **kw)
-    self.token_learner = TokenLearner(self.num_tokens, self.token_learner_ff_mult,
-                                      self.token_pooling, **kw)
-    if self.map_coords:
-      self.coordinate_mix = dense(self.spatial.out_dim, self.spatial.out_dim + 2, **kw)
-    if self.token_norm:
-      self.tokens_norm = layer_norm(use_bias=True, **kw)
+    self.token_learner = TokenLearner(self.num_tokens, self.token_learner_ff_mult, **kw)
     # The temporal stack and head always compute in float32: their keys and values are
     # projected from the un-normalised residual stream (as the reference), so attention logits
     # are large and bfloat16 rounding flips the softmax (17% error on identical tokens at init).
@@ -96,12 +85,7 @@ class VOT(nn.Module):
     self._check_video(video)
     b, t = video.shape[:2]
     frames = video.reshape(b * t, *video.shape[2:]).astype(self.dtype)
-    feats = self.encoder(frames, train=train)
-    if self.map_coords:
-      feats = self.coordinate_mix(jnp.concatenate([feats, _coordinates(feats)], axis=-1))
-    tokens = self.token_learner(feats)
-    if self.token_norm:
-      tokens = self.tokens_norm(tokens)
+    tokens = self.token_learner(self.encoder(frames, train=train))
     tokens = tokens.reshape(b, t, self.num_tokens, tokens.shape[-1])
     pos = posemb_sincos_1d(t, tokens.shape[-1])
     return self.transformer(tokens.astype(jnp.float32) + pos[None, :, None, :], train=train)
@@ -112,13 +96,6 @@ class VOT(nn.Module):
     return logits.reshape(-1, *GRID)
 
 
-def _coordinates(feats: jax.Array) -> jax.Array:
-  """(N, h, w, 2): each position's (row, col), from -1 to 1, in `feats`' dtype."""
-  n, h, w, _ = feats.shape
-  rows, cols = jnp.meshgrid(jnp.linspace(-1, 1, h), jnp.linspace(-1, 1, w), indexing="ij")
-  return jnp.broadcast_to(jnp.stack([rows, cols], -1), (n, h, w, 2)).astype(feats.dtype)
-
-
 _TEMPORAL_PAPER = TemporalConfig()
 _TEMPORAL_TINY = TemporalConfig(depth=2, heads=8, dim_head=8)
 # Tiny: 64x64 frames, two stages down to an 8x8 map, window 4 (so block and grid partitions
@@ -127,19 +104,17 @@ _TEMPORAL_TINY = TemporalConfig(depth=2, heads=8, dim_head=8)
 # - the last stage is 96 wide: the head is linear on the pooled token, and no linear map from
 #   32 numbers to the 192 cells gets below 0.5 of the train-mean constant's PE even when the
 #   32 numbers are chosen knowing the label (96: 0.03; bench/label_bounds.py);
-# - coordinates joined to the encoder map, softmax TokenLearner pooling and a LayerNorm on the
-#   tokens (without it the frame embedding is ~20x the tokens) were in the first recipe that
-#   beat the constant, but are not shown to help: in an ablation, the width and no dropout
-#   alone learned faster (0.83 vs 0.87 of the constant at 1200 steps, one seed; RESULTS);
 # - no dropout.
-# The input stays the reference's raw 0..255 pixels.
+# Otherwise it is the reference's architecture, raw 0..255 pixels in: coordinates joined to the
+# encoder map, softmax TokenLearner pooling and a LayerNorm on the tokens, in the first recipe
+# that beat the constant, did not help (bench/learning.py without them: 0.826 of the constant
+# at best, 0.846 at step 2048, against 0.822 and 0.827 with them; one seed each).
 _MAXVIT_TINY = MaxViTConfig(stem_dim=16, dims=(16, 96), depths=(1, 1), dim_head=8, window=4,
                             dropout=0.0)
 _SWIN_TINY = SwinConfig(
   embed_dim=48, depths=(2, 2), heads=(6, 12), head_dim=8, window=4, downscaling=(4, 2)
 )
-_TINY = {"image_size": 64, "temporal": _TEMPORAL_TINY, "map_coords": True,
-         "token_pooling": "softmax", "token_norm": True}
+_TINY = {"image_size": 64, "temporal": _TEMPORAL_TINY}
 _CONFIGS: dict[tuple[str, str], dict[str, Any]] = {
   ("maxvit", "paper"): {"image_size": 224, "spatial": MaxViTConfig(), "temporal": _TEMPORAL_PAPER},
   ("maxvit2", "paper"): {
@@ -170,8 +145,7 @@ _DEFINING = {
   "maxvit2": {"second_attention": "block", "second_merge": None},
   "maxvit2_ref": {"second_attention": "block", "second_merge": "grid"},
 }
-_TOP_LEVEL = ("image_size", "num_tokens", "token_learner_ff_mult", "map_coords", "token_pooling",
-              "token_norm", "dtype", "param_dtype")
+_TOP_LEVEL = ("image_size", "num_tokens", "token_learner_ff_mult", "dtype", "param_dtype")
 _TEMPORAL_PREFIX = "temporal_"
 
 
