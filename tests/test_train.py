@@ -259,7 +259,7 @@ _EIGHT_VS_ONE = textwrap.dedent("""
     optimizers = {"adam": train.make_optimizer(cfg, train.learning_rate_schedule(cfg, 10)),
                   "sgd": optax.inject_hyperparams(optax.sgd)(learning_rate=1.0)}
     rng = np.random.default_rng(0)
-    batch = {"video": rng.integers(0, 256, (8, 7, 32, 32, 3), dtype=np.uint8),
+    batch = {"video": rng.integers(0, 256, (8, 25, 32, 32, 3), dtype=np.uint8),
              "label": (rng.random((8, 12, 16)) < 0.2).astype(np.float32)}
     meshes = {n: parallel.make_mesh(jax.devices()[:n]) for n in (8, 1)}
     leaves = lambda t: jax.tree.leaves(jax.tree.map(parallel.to_host, t))
