@@ -312,8 +312,10 @@ def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(mini,
   r = json.loads(proc.stdout.strip().splitlines()[-1])
   assert r["devices"] == 8
   assert r["update"] > 5e-4  # Adam's step moved the parameters (lr 1e-3)
-  # The same gradient on 8 devices and on 1, up to the order of float sums.
-  assert r["grad_max"] > 0 and r["grad_diff"] < 1e-5 * r["grad_max"]
+  # The same gradient on 8 devices and on 1, up to the order of float sums: measured 1.1e-5 of
+  # the largest for tiny Swin, whose raw-pixel tokens are large (5e-5 on 7 frames); a
+  # sharding error would be of the gradient's own size.
+  assert r["grad_max"] > 0 and r["grad_diff"] < 1e-4 * r["grad_max"]
   assert r["stats_diff"] < 1e-5 * max(1.0, r["stats_moved"])  # BatchNorm saw the whole batch
   if variant == "maxvit":
     assert r["stats_moved"] > 1e-3  # (the step did update them)
