@@ -22,6 +22,7 @@ import statistics
 import sys
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import jax
 import numpy as np
@@ -49,14 +50,12 @@ def make_step(model, batch: int, frames: int):
   return step, state, parallel.to_global(host, mesh)
 
 
-def time_step(step, state, batch, repeats: int) -> tuple[float, list[float], float]:
-  """(compile seconds, per-step seconds, FLOPs per step). The state is donated: each
-  step consumes the last one's."""
+def compile_and_time(step, state, batch, repeats: int) -> tuple[Any, Any, float, list[float]]:
+  """(compiled step, the state after the timed steps, compile seconds, per-step seconds).
+  The state is donated: each step consumes the last one's."""
   t = time.perf_counter()
   compiled = step.lower(state, batch).compile()
   compile_s = time.perf_counter() - t
-  cost = compiled.cost_analysis()
-  cost = cost[0] if isinstance(cost, list | tuple) else cost
   state, metrics = compiled(state, batch)  # warm-up
   jax.block_until_ready(metrics)
   runs = []
@@ -65,6 +64,14 @@ def time_step(step, state, batch, repeats: int) -> tuple[float, list[float], flo
     state, metrics = compiled(state, batch)
     jax.block_until_ready((state, metrics))
     runs.append(time.perf_counter() - t)
+  return compiled, state, compile_s, runs
+
+
+def time_step(step, state, batch, repeats: int) -> tuple[float, list[float], float]:
+  """(compile seconds, per-step seconds, FLOPs per step)."""
+  compiled, _, compile_s, runs = compile_and_time(step, state, batch, repeats)
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, list | tuple) else cost
   return compile_s, runs, float(cost["flops"])
 
 

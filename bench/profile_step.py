@@ -18,14 +18,13 @@ import re
 import statistics
 import sys
 import tempfile
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import jax
 from jax._src.lib import _profile_data
 from machine import cpu_description
-from model_step import make_step
+from model_step import compile_and_time, make_step
 
 from vot_jax.config import PRESETS, VARIANTS
 from vot_jax.models import create_model
@@ -76,17 +75,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
   model = create_model(args.variant, args.preset)
   step, state, batch = make_step(model, args.batch, args.frames)
-  start = time.perf_counter()
-  compiled = step.lower(state, batch).compile()
-  compile_s = time.perf_counter() - start
-  state, metrics = compiled(state, batch)
-  jax.block_until_ready(metrics)
-  runs = []
-  for _ in range(args.repeats):
-    start = time.perf_counter()
-    state, metrics = compiled(state, batch)
-    jax.block_until_ready((state, metrics))
-    runs.append(time.perf_counter() - start)
+  compiled, state, compile_s, runs = compile_and_time(step, state, batch, args.repeats)
   with tempfile.TemporaryDirectory() as trace_dir:
     jax.profiler.start_trace(trace_dir)
     for _ in range(args.profiled):

@@ -402,7 +402,8 @@ def import_torch(
 
   `variant`: "maxvit", "maxvit2" (imported as `maxvit2_ref`, see the module docstring) or
   "swin"; `preset` and `overrides` as `create_model` (the reference's own models are the
-  "paper" preset). Raises ValueError naming every unknown, missing, misshapen or unacceptable entry of `state_dict`.
+  "paper" preset). Raises ValueError naming every unknown, missing, misshapen or unacceptable
+  entry of `state_dict`.
   """
   if variant not in IMPORT_VARIANTS:
     raise ValueError(f"import_torch: unknown variant {variant!r}; allowed: {list(IMPORT_VARIANTS)}")
