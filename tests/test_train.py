@@ -214,8 +214,10 @@ def test_init_from_starts_from_another_runs_final_variables(mini, tiny_run, tmp_
     train._load_init_variables(str(w), create_model("maxvit", "tiny"))
   # A fine-tuning run whose steps barely move (lr 1e-20) ends where the other run ended;
   # from a fresh init it would be ~1e-4 away (8 steps of Adam at 1e-5).
+  # --head-init applies to fresh runs only: here the head is the other run's.
   tuned = tmp_path / "tuned"
-  mini.train_result(tuned, "--init-from", str(w), "--epochs", "1", "--lr", "1e-20")
+  mini.train_result(tuned, "--init-from", str(w), "--epochs", "1", "--lr", "1e-20",
+                    "--head-init", "mean")
   before = evaluate.load_trained(w)[1]
   after = evaluate.load_trained(tuned)[1]
   for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True):
@@ -224,6 +226,13 @@ def test_init_from_starts_from_another_runs_final_variables(mini, tiny_run, tmp_
   saved = json.loads((tuned / "config.json").read_text())["config"]
   assert saved["init_from"] == os.path.relpath(w, tuned) and "workdir" not in saved
   assert evaluate.load_trained(tuned)[2]["init_from"] == str(w)
+
+
+def test_head_init_mean_starts_at_the_train_mean_constant(mini, tmp_path):
+  # Steps of lr 1e-20 do not move it: the run's PE is its train-mean constant's.
+  r = mini.train_result(tmp_path / "w", "--head-init", "mean", "--epochs", "1", "--lr", "1e-20")
+  assert r["pe"] == pytest.approx(r["pe_train_mean"], rel=1e-5)
+  assert r["skill"] == pytest.approx(0.0, abs=1e-5)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(mini, tmp_path):

@@ -129,6 +129,17 @@ def init_state(model: Any, optimizer: optax.GradientTransformation, seed: int,
   return jax.device_put(state, replicated)
 
 
+def start_head_at_mean(state: TrainState, mean_grid: np.ndarray) -> TrainState:
+  """`state` with the output layer's kernel zero and its bias `mean_grid` (12, 16) flattened
+  as the head's outputs are, so the model predicts `mean_grid` for every video. Each new
+  leaf keeps its old one's sharding."""
+  head = state.params["head"]
+  new_head = {"kernel": np.zeros(head["kernel"].shape, head["kernel"].dtype),
+              "bias": np.asarray(mean_grid, head["bias"].dtype).reshape(head["bias"].shape)}
+  new_head = {k: jax.device_put(v, head[k].sharding) for k, v in new_head.items()}
+  return state.replace(params={**state.params, "head": new_head})
+
+
 def abstract_state(model: Any, optimizer: optax.GradientTransformation,
                    mesh: jax.sharding.Mesh) -> TrainState:
   """Shapes, dtypes and (replicated) shardings of the state, without computing it."""
@@ -261,9 +272,13 @@ def _start_state(s: _Setup, mgr: Any, abstract: TrainState,
   """The latest checkpoint's state (checked against the data), or a fresh one."""
   start = mgr.latest_step() or 0
   if not start:
-    init = (_load_init_variables(s.config.init_from, s.model, programs) if s.config.init_from
-            else None)
-    return init_state(s.model, s.optimizer, s.config.seed, s.mesh, init, programs), 0
+    if s.config.init_from:
+      init = _load_init_variables(s.config.init_from, s.model, programs)
+      return init_state(s.model, s.optimizer, s.config.seed, s.mesh, init, programs), 0
+    state = init_state(s.model, s.optimizer, s.config.seed, s.mesh, None, programs)
+    if s.config.head_init == "mean":
+      state = start_head_at_mean(state, s.train_mean)
+    return state, 0
   if start > s.total_steps:
     raise ValueError(f"{s.run.path}: checkpoint at step {start} is past this run's "
                      f"{s.total_steps} steps (epochs={s.config.epochs})")
