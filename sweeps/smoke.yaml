@@ -26,6 +26,9 @@ training:
   checkpoint_every: 50
   eval_every: 1  # a test PE after every epoch: the report's learning curves
   frame_stride: 8  # frames 0, 8, .., 48 of the 50: 7 per video, as bench/learning.py
+  # The untrained tiny model predicts ~17x the constant's PE; 12 steps do not undo that. Start
+  # it at the constant (bench/RESULTS.md).
+  head_init: mean
 experiments:
   train:
     - name: scratch
