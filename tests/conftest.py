@@ -41,19 +41,33 @@ class Mini:
     return [sys.executable, "-m", "vot_jax.train", *TINY_RUN, "--manual-dir", str(self.raw),
             "--data-dir", str(self.data), "--workdir", str(workdir), *extra]
 
-  def train(self, workdir: Path, *extra: str,
-            xla_devices: int | None = None) -> subprocess.CompletedProcess:
+  def _env(self, xla_devices: int | None) -> dict[str, str]:
     env = dict(self.env)
     if xla_devices:
       env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={xla_devices}"
-    return subprocess.run(self.train_args(workdir, *extra), env=env, capture_output=True,
-                          text=True, timeout=600)
+    return env
+
+  def train(self, workdir: Path, *extra: str,
+            xla_devices: int | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(self.train_args(workdir, *extra), env=self._env(xla_devices),
+                          capture_output=True, text=True, timeout=600)
 
   def train_result(self, workdir: Path, *extra: str, xla_devices: int | None = None) -> dict:
     """The result line of a run that must succeed."""
-    proc = self.train(workdir, *extra, xla_devices=xla_devices)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return self.train_results([(workdir, extra, xla_devices)])[0]
+
+  def train_results(self, runs: list[tuple[Path, tuple[str, ...], int | None]]) -> list[dict]:
+    """The result lines of independent runs (workdir, extra flags, devices), run side by
+    side: a tiny run keeps about one of two cores busy."""
+    procs = [subprocess.Popen(self.train_args(w, *extra), env=self._env(devices),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for w, extra, devices in runs]
+    results = []
+    for proc in procs:
+      out, err = proc.communicate(timeout=600)
+      assert proc.returncode == 0, err[-3000:]
+      results.append(json.loads(out.strip().splitlines()[-1]))
+    return results
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -62,13 +62,13 @@ def test_check_fits_names_both_numbers_and_the_ways_out():
 def test_device_cache_trains_bit_equal_to_streaming_on_one_and_eight_devices(mini, tiny_run,
                                                                              tmp_path):
   _, streamed = tiny_run
-  for mode in ("device", "host"):
-    r = mini.train_result(tmp_path / mode, "--cache", mode)
-    assert r["params_sha256"] == streamed["params_sha256"], mode
-  eight = {mode: mini.train_result(tmp_path / f"eight_{mode}", "--cache", mode, "--batch-size",
-                                   "8", xla_devices=8) for mode in ("none", "device")}
-  assert eight["device"]["devices"] == 8 and eight["device"]["steps"] == 4
-  assert eight["device"]["params_sha256"] == eight["none"]["params_sha256"]
+  runs = [(tmp_path / mode, ("--cache", mode), None) for mode in ("device", "host")]
+  runs += [(tmp_path / f"eight_{mode}", ("--cache", mode, "--batch-size", "8"), 8)
+           for mode in ("none", "device")]
+  device, host, eight_none, eight_device = mini.train_results(runs)
+  assert device["params_sha256"] == host["params_sha256"] == streamed["params_sha256"]
+  assert eight_device["devices"] == 8 and eight_device["steps"] == 4
+  assert eight_device["params_sha256"] == eight_none["params_sha256"]
 
 
 def test_device_cache_resumes_exactly_after_kill_9(mini, tiny_run, tmp_path):
