@@ -228,18 +228,11 @@ def test_init_from_starts_from_another_runs_final_variables(mini, tiny_run, tmp_
   assert evaluate.load_trained(tuned)[2]["init_from"] == str(w)
 
 
-def test_head_init_mean_starts_the_head_at_the_train_mean_grid(mini, tmp_path):
-  from vot_jax import data, evaluate
-
-  # Steps of lr 1e-20 do not move it: the final head is the initial one.
-  w = tmp_path / "w"
-  r = mini.train_result(w, "--head-init", "mean", "--epochs", "1", "--lr", "1e-20")
-  head = evaluate.load_trained(w)[1]["params"]["head"]
-  mean = data.label_mean("ball_single", image_size=64, data_dir=str(mini.data),
-                         frame_stride=MINI_STRIDE)
-  np.testing.assert_allclose(np.asarray(head["bias"]).reshape(mean.shape), mean, atol=1e-6)
-  # Near the constant, where a random head on raw pixels is many times its PE.
-  assert abs(r["skill"]) < 0.5, r
+def test_head_init_mean_starts_at_the_train_mean_constant(mini, tmp_path):
+  # Steps of lr 1e-20 do not move it: the run's PE is its train-mean constant's.
+  r = mini.train_result(tmp_path / "w", "--head-init", "mean", "--epochs", "1", "--lr", "1e-20")
+  assert r["pe"] == pytest.approx(r["pe_train_mean"], rel=1e-5)
+  assert r["skill"] == pytest.approx(0.0, abs=1e-5)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(mini, tmp_path):

@@ -32,9 +32,9 @@ SCHEDULES = ("constant", "cosine")
 # and "device" decode the training split once and keep it in that memory (vot_jax.cache).
 CACHES = ("none", "host", "device")
 # How the output layer starts in a fresh run: "random" is flax's default (the paper's recipe);
-# "mean" starts its bias at the training split's mean grid and scales its random kernel by
-# 0.1, so the untrained model predicts close to the train-mean constant (1.17 of its PE)
-# instead of about 17 times it (tiny MaxViT on raw 0..255 pixels, bench/RESULTS.md).
+# "mean" starts its bias at the training split's mean grid and its kernel at zero, so the
+# untrained model predicts the train-mean constant instead of about 17 times its PE (tiny
+# MaxViT on raw 0..255 pixels, bench/RESULTS.md).
 HEAD_INITS = ("random", "mean")
 GRID = GRID_HW  # (rows, columns) of the label and of the model's output
 # Top-camera frames kept of the 50 a recording has: 0, 2, .., 48, the paper's 25. The label
@@ -99,8 +99,8 @@ class TrainConfig:
                                    "start this one")
   head_init: str = _setting("random", "how a fresh run's output layer starts (not with "
                             "init_from): random, the paper's; mean: bias = the training "
-                            "split's mean grid, random kernel x 0.1, so step 0 predicts close "
-                            "to the train-mean constant", choices=HEAD_INITS, sweep=True)
+                            "split's mean grid, kernel 0, so step 0 predicts the train-mean "
+                            "constant", choices=HEAD_INITS, sweep=True)
   checkpoint_every: int = _setting(500, "steps between checkpoints (one is also saved at each "
                                    "epoch end)", minimum=1, operational=True, sweep=True)
   keep: int = _setting(3, "checkpoints kept", minimum=1, operational=True)

@@ -129,20 +129,12 @@ def init_state(model: Any, optimizer: optax.GradientTransformation, seed: int,
   return jax.device_put(state, replicated)
 
 
-# "mean" head init: the random kernel is scaled by this, not zeroed. With a zero kernel the
-# model sat at the constant (1.001 of its PE after 320 steps on cube_single, against 0.983
-# for the random head); scaled by 0.1 it reached 0.890 at step 300 where the random head was
-# at 0.954 (bench/RESULTS.md).
-HEAD_KERNEL_SCALE = 0.1
-
-
 def start_head_at_mean(state: TrainState, mean_grid: np.ndarray) -> TrainState:
-  """`state` with the output layer's bias `mean_grid` (12, 16), flattened as the head's
-  outputs are, and its kernel scaled by HEAD_KERNEL_SCALE: the model starts near predicting
-  `mean_grid` for every video. Each new leaf keeps its old one's sharding."""
+  """`state` with the output layer's kernel zero and its bias `mean_grid` (12, 16) flattened
+  as the head's outputs are, so the model predicts `mean_grid` for every video. Each new
+  leaf keeps its old one's sharding."""
   head = state.params["head"]
-  kernel = np.asarray(parallel.to_host(head["kernel"])) * HEAD_KERNEL_SCALE
-  new_head = {"kernel": kernel.astype(head["kernel"].dtype),
+  new_head = {"kernel": np.zeros(head["kernel"].shape, head["kernel"].dtype),
               "bias": np.asarray(mean_grid, head["bias"].dtype).reshape(head["bias"].shape)}
   new_head = {k: jax.device_put(v, head[k].sharding) for k, v in new_head.items()}
   return state.replace(params={**state.params, "head": new_head})
