@@ -64,8 +64,8 @@ def main(argv: list[str] | None = None) -> int:
         workdir=str(root / "run"), variant=args.variant, preset="tiny", subset=args.subset,
         data_dir=str(records), epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
-        schedule=args.schedule, head_init=args.head_init, seed=args.seed, frame_stride=args.frame_stride, eval_every=1,
-        progress=False)
+        schedule=args.schedule, head_init=args.head_init, seed=args.seed,
+        frame_stride=args.frame_stride, eval_every=1, progress=False)
     start = time.perf_counter()
     result = train.train(config)
     trained = time.perf_counter() - start

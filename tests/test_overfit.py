@@ -9,8 +9,9 @@ misaligned with its video or a broken gradient cannot get there.
 
 Each video keeps its first and last frames (0 and 48 of the 50): the label is the
 whole trajectory's, so the model still has to tie what it sees to the grid, and
-the steps stay cheap. Measured in the default suite on the idle 2-core machine
-(2026-12-15): MaxViT 51 s with its compiles, Swin 58 s (alone: 90 steps, 38 s).
+the steps stay cheap. Measured on the idle 2-core machine (2026-12-15): in the default
+suite MaxViT 32 s with its compiles, Swin 39 s; this file alone, with a cold compilation
+cache, 45-49 s and 58-61 s.
 """
 
 from __future__ import annotations
