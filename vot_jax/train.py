@@ -31,6 +31,7 @@ import optax
 from tfds_cloudgripper.progress import Progress
 from vot_jax import cache, checkpoint, data, evaluate, metrics, parallel
 from vot_jax.config import TrainConfig
+from vot_jax.models import abstract_variables
 from vot_jax.programs import ProgramCache, model_key
 from vot_jax.rundir import RunDir
 
@@ -99,6 +100,13 @@ def _optimizer_key(config: TrainConfig, schedule: float | optax.Schedule, total_
   return key
 
 
+# The init program runs once per run, so it is compiled for compile time, not run time: its
+# ~100 random draws take ~10 s to compile at XLA's default optimisation on 2 CPU cores and
+# about half that without it (tiny preset; bench/RESULTS.md, "Compiling the init").
+INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0,
+                         "xla_llvm_disable_expensive_passes": True}
+
+
 def _fresh_state(model: Any, optimizer: optax.GradientTransformation, seed: int,
                  variables: Any, sharding: jax.sharding.Sharding,
                  programs: ProgramCache | None = None) -> TrainState:
@@ -107,9 +115,10 @@ def _fresh_state(model: Any, optimizer: optax.GradientTransformation, seed: int,
     s = model.image_size
     video = jnp.zeros((1, 1, s, s, 3), jnp.uint8)  # parameter shapes do not depend on B or T
     programs = ProgramCache() if programs is None else programs
-    init = programs.get(("init", model_key(model), sharding),
-                        lambda: jax.jit(model.init, out_shardings=sharding))
-    variables = init({"params": init_rng}, video)
+    rngs = {"params": init_rng}
+    init = programs.get(("init", model_key(model), sharding), lambda: jax.jit(
+        model.init, out_shardings=sharding).lower(rngs, video).compile(INIT_COMPILER_OPTIONS))
+    variables = init(rngs, video)
   variables = dict(variables)
   params = variables.pop("params")
   return TrainState(step=jnp.zeros((), jnp.int32), params=params, model_state=variables,
@@ -144,7 +153,8 @@ def abstract_state(model: Any, optimizer: optax.GradientTransformation,
                    mesh: jax.sharding.Mesh) -> TrainState:
   """Shapes, dtypes and (replicated) shardings of the state, without computing it."""
   sharding = parallel.replicated(mesh)
-  shapes = jax.eval_shape(lambda: _fresh_state(model, optimizer, 0, None, sharding))
+  shapes = jax.eval_shape(lambda v: _fresh_state(model, optimizer, 0, v, sharding),
+                          abstract_variables(model))
   return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
 
 
