@@ -34,7 +34,7 @@ def _minimal(**overrides):
   return raw
 
 
-@pytest.mark.parametrize("name", ["zero_shot", "finetune", "smoke"])
+@pytest.mark.parametrize("name", ["zero_shot", "finetune", "smoke", "sim_benchmark"])
 def test_shipped_specs_validate(name):
   s = spec.load_spec(SWEEPS / f"{name}.yaml")
   p = spec.plan(s)
@@ -60,6 +60,21 @@ def test_zero_shot_has_every_table_cell():
                  ("icosahedron_quintuple", "icosahedron_quintuple_static")]:
       assert (variant, x, y) in pairs and (variant, y, x) in pairs
   assert len(p.evals) == 3 * (18 + 13 + 8)
+
+
+def test_sim_benchmark_has_both_maxvits_on_every_table_and_fig5_cell():
+  s = spec.load_spec(SWEEPS / "sim_benchmark.yaml")
+  p = spec.plan(s)
+  assert set(s.variants) == {"maxvit", "maxvit2"} and s.reports == ("table1", "table2", "fig5")
+  assert s.data.simulate.train >= 200  # hundreds of recordings per subset
+  scratch = [c for c in p.train if not c.source]
+  assert len(scratch) == 2 * 18
+  finetunes = {(c.variant, c.subset) for c in p.train if c.source}
+  assert {v for v, _ in finetunes} == {"maxvit", "maxvit2"} and len(finetunes) == 2 * 4
+  pairs = {(e.train.split("/")[0], e.train.split("/")[-1], e.test) for e in p.evals}
+  for variant in s.variants:
+    assert (variant, "ball_single", "ball_quintuple") in pairs
+    assert (variant, "icosahedron_quintuple_static", "icosahedron_quintuple") in pairs
 
 
 def test_finetune_plan_sources_before_fine_tunes():

@@ -1,0 +1,77 @@
+# A medium simulated benchmark (issue 10): Tables I and II and Fig. 5 for VOT-MaxViT and
+# VOT-MaxViT-2 (finding iv compares them), tiny preset, 256 training and 48 test recordings
+# per subset, 320 steps per model. Sized for about 2 hours on 2 cores with two sweep
+# processes sharing the workdir (one tiny training step keeps about one core busy):
+#   python -m vot_jax.sweep sweeps/sim_benchmark.yaml & python -m vot_jax.sweep sweeps/sim_benchmark.yaml
+# The recipe is bench/learning.py's (bench/RESULTS.md, "Does VOT learn at small scale?"):
+# at 320 steps those runs were at 0.98-1.00 of the train-mean constant, so expect cells
+# near their constants, not the paper's skill.
+name: sim_benchmark
+data:
+  builder: cloudgripper_push
+  data_dir: ../runs/data_sim_benchmark
+  simulate:
+    subsets: all
+    train: 256
+    test: 48
+    seed: 1
+    top_size: [128, 72]
+    bottom_size: [160, 120]
+    workers: 2
+models:
+  preset: tiny
+  variants:
+    maxvit: {lr: 2.0e-3}
+    maxvit2: {lr: 2.0e-3}
+training:
+  epochs: 10  # 32 steps of 8 videos each
+  batch_size: 8
+  schedule: cosine
+  warmup_steps: 30
+  precision: float32
+  seed: 0
+  checkpoint_every: 64
+  eval_every: 2  # the learning curves: a test PE every 64 steps
+  frame_stride: 8
+experiments:
+  train:
+    - name: scratch
+      subsets: all
+    - name: finetune
+      from: scratch
+      epochs: 3
+      subsets:
+        ball_single: ball_quintuple
+        cube_single: cube_quintuple
+        foam_single: foam_quintuple
+        icosahedron_single: icosahedron_quintuple
+      sizes:
+        default: [32, 128]
+  eval:
+    - train: scratch
+      self: true
+      pairs:
+        - [ball_single, ball_double]
+        - [ball_single, ball_triple]
+        - [ball_single, ball_quintuple]
+        - [cube_single, cube_double]
+        - [cube_single, cube_triple]
+        - [cube_single, cube_quintuple]
+        - [foam_single, foam_double]
+        - [foam_single, foam_triple]
+        - [foam_single, foam_quintuple]
+        - [icosahedron_single, icosahedron_double]
+        - [icosahedron_single, icosahedron_triple]
+        - [icosahedron_single, icosahedron_quintuple]
+        - [icosahedron_single, icosahedron_quintuple_static]
+        - [foam_single, ball_single]
+        - [ball_single, foam_single]
+        - [cube_single, icosahedron_single]
+        - [icosahedron_single, cube_single]
+        - [ball_single, ball_green_single]
+        - [ball_green_single, ball_single]
+        - [icosahedron_quintuple, icosahedron_quintuple_static]
+        - [icosahedron_quintuple_static, icosahedron_quintuple]
+    - train: finetune
+      self: true
+reports: [table1, table2, fig5]
