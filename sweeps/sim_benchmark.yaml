@@ -1,12 +1,12 @@
 # A medium simulated benchmark (issue 10): Tables I and II and Fig. 5 for VOT-MaxViT and
 # VOT-MaxViT-2 (finding iv compares them), tiny preset, 256 training and 48 test recordings
-# per subset, 192 steps per model: sized for 2 hours on 2 cores (about 12 minutes of
+# per subset, 160 steps per model: sized for 2 hours on 2 cores (about 12 minutes of
 # simulation, then about 10 training videos a second). A second sweep process on the same
 # 2 cores does not help: one tiny step already keeps them busy (measured: 4.9 videos/s
 # each for two processes side by side).
 #   python -m vot_jax.sweep sweeps/sim_benchmark.yaml
 # The recipe is bench/learning.py's (bench/RESULTS.md, "Does VOT learn at small scale?"):
-# at 192-384 steps those runs were at 0.98-1.06 of the train-mean constant, so expect cells
+# at 128-384 steps those runs were at 0.98-1.09 of the train-mean constant, so expect cells
 # near their constants, not the paper's skill.
 name: sim_benchmark
 data:
@@ -26,7 +26,7 @@ models:
     maxvit: {lr: 2.0e-3}
     maxvit2: {lr: 2.0e-3}
 training:
-  epochs: 6  # 32 steps of 8 videos each
+  epochs: 5  # 32 steps of 8 videos each
   batch_size: 8
   schedule: cosine
   warmup_steps: 30
