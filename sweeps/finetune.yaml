@@ -39,11 +39,7 @@ experiments:
         swin: [700, 1400, 2100, 2800, 3500, 4200, 4900, 5600, 6300, 7000]
   eval:
     - train: pretrain
-      pairs:
-        - [ball_single, ball_quintuple]
-        - [cube_single, cube_quintuple]
-        - [foam_single, foam_quintuple]
-        - [icosahedron_single, icosahedron_quintuple]
+      pairs_for: [fig5]  # each pre-trained model on the subset it is tuned on: the 0 point
     - train: finetune
       self: true
 reports: [fig5]

@@ -52,28 +52,7 @@ experiments:
   eval:
     - train: scratch
       self: true
-      pairs:
-        - [ball_single, ball_double]
-        - [ball_single, ball_triple]
-        - [ball_single, ball_quintuple]
-        - [cube_single, cube_double]
-        - [cube_single, cube_triple]
-        - [cube_single, cube_quintuple]
-        - [foam_single, foam_double]
-        - [foam_single, foam_triple]
-        - [foam_single, foam_quintuple]
-        - [icosahedron_single, icosahedron_double]
-        - [icosahedron_single, icosahedron_triple]
-        - [icosahedron_single, icosahedron_quintuple]
-        - [icosahedron_single, icosahedron_quintuple_static]
-        - [foam_single, ball_single]
-        - [ball_single, foam_single]
-        - [cube_single, icosahedron_single]
-        - [icosahedron_single, cube_single]
-        - [ball_single, ball_green_single]
-        - [ball_green_single, ball_single]
-        - [icosahedron_quintuple, icosahedron_quintuple_static]
-        - [icosahedron_quintuple_static, icosahedron_quintuple]
+      pairs_for: [table1, table2]  # the 13 + 8 zero-shot evaluations they read
     - train: finetune
       self: true
 reports: [table1, table2, fig5]

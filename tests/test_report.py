@@ -5,6 +5,7 @@ import numpy as np
 from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
+from tfds_cloudgripper.subsets import SUBSET_NAMES
 from vot_jax import report
 from vot_jax import spec as spec_lib
 
@@ -54,6 +55,25 @@ def test_table2_gp_is_cross_minus_partner_scratch():
     expected += [500.0 - _self_pe(y), 300.0 - _self_pe(x)]
   assert rows["maxvit"] == expected
   assert rows["Average"] == rows["maxvit"]
+
+
+def test_cross_pairs_are_exactly_what_the_tables_read():
+  table1, table2 = report.cross_pairs("table1", {}), report.cross_pairs("table2", {})
+  assert len(table1) == 13 and len(table2) == 8
+  own = [_record("maxvit", s, s, 10.0) for s in SUBSET_NAMES]
+  cross = [_record("maxvit", t, s, 50.0) for t, s in table1 + table2]
+  pe = report.pe_lookup(own + cross, "scratch")
+  gps = [gp for s, (_, gp) in report.table1_cells(pe, ["maxvit"])["maxvit"].items()
+         if not s.endswith("_single")]
+  assert gps == [40.0] * 13
+  assert report.table2_cells(pe, ["maxvit"])["maxvit"] == [40.0] * 8
+  for dropped in range(len(cross)):  # each one is needed
+    pe = report.pe_lookup(own + cross[:dropped] + cross[dropped + 1:], "scratch")
+    cells = report.table1_cells(pe, ["maxvit"])["maxvit"]
+    assert (None in report.table2_cells(pe, ["maxvit"])["maxvit"]
+            or [gp for s, (_, gp) in cells.items() if not s.endswith("_single")].count(None))
+  assert report.cross_pairs("fig5", {"ball_single": "ball_quintuple"}) == (
+      ("ball_single", "ball_quintuple"),)
 
 
 def test_missing_cells_are_dashes_and_paper_numbers_are_labelled():

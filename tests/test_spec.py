@@ -77,6 +77,61 @@ def test_sim_benchmark_has_both_maxvits_on_every_table_and_fig5_cell():
     assert (variant, "icosahedron_quintuple_static", "icosahedron_quintuple") in pairs
 
 
+def _eval_pairs(raw):
+  return {(e.train, e.test) for e in spec.plan(spec.parse_spec(raw)).evals}
+
+
+def test_pairs_for_expands_to_the_evaluations_the_reports_read():
+  listed = yaml.safe_load((SWEEPS / "zero_shot.yaml").read_text())
+  table1 = [[f"{o}_single", f"{o}_{b}"] for o in ("ball", "cube", "foam", "icosahedron")
+            for b in ("double", "triple", "quintuple")]
+  table1.append(["icosahedron_single", "icosahedron_quintuple_static"])
+  table2 = [[x, y] for a, b in [("foam_single", "ball_single"),
+                                ("cube_single", "icosahedron_single"),
+                                ("ball_single", "ball_green_single"),
+                                ("icosahedron_quintuple", "icosahedron_quintuple_static")]
+            for x, y in ((a, b), (b, a))]
+  written = yaml.safe_load((SWEEPS / "zero_shot.yaml").read_text())
+  del written["experiments"]["eval"][0]["pairs_for"]
+  written["experiments"]["eval"][0]["pairs"] = table1 + table2
+  assert _eval_pairs(listed) == _eval_pairs(written)
+  assert len(_eval_pairs(listed)) == 3 * (18 + 13 + 8)
+  only_table2 = yaml.safe_load((SWEEPS / "zero_shot.yaml").read_text())
+  only_table2["experiments"]["eval"][0].update(self=False, pairs_for=["table2"])
+  assert {(t.split("/")[-1], s) for t, s in _eval_pairs(only_table2)} == {
+      tuple(p) for p in table2}
+
+
+def test_pairs_for_fig5_follows_the_fine_tune_groups_subsets():
+  raw = _minimal()
+  raw["experiments"]["train"].append(
+      {"name": "tune", "from": "scratch", "subsets": {"ball_single": "ball_double"},
+       "sizes": {"default": [4]}, "epochs": 1})
+  raw["experiments"]["eval"] = [{"train": "scratch", "pairs_for": ["fig5"]},
+                                {"train": "tune", "self": True}]
+  pairs = _eval_pairs(raw)
+  assert ("maxvit/scratch/ball_single", "ball_double") in pairs
+  assert {s for t, s in pairs if "/scratch/" in t} == {"ball_double"}
+
+
+@pytest.mark.parametrize("eval_item, message", [
+    ({"train": "scratch", "pairs_for": ["table1"]},
+     r"eval\[0\]\.pairs_for\[0\]: table1 needs models trained on cube_single, foam_single, "
+     r"icosahedron_single, which train group 'scratch' does not train"),
+    ({"train": "scratch", "pairs_for": ["fig5"]},
+     r"pairs_for\[0\]: fig5 needs a train group fine-tuned from 'scratch'"),
+    ({"train": "scratch", "pairs_for": ["table3"]}, r"pairs_for\[0\]: 'table3' is not allowed"),
+    ({"train": "scratch", "pairs_for": "table1"}, r"pairs_for: expected a list of reports"),
+])
+def test_pairs_for_names_what_a_report_cannot_get(eval_item, message):
+  raw = _minimal()
+  raw["experiments"]["train"][0]["subsets"] = ["ball_single", "ball_double", "ball_triple",
+                                               "ball_quintuple", "icosahedron_quintuple_static"]
+  raw["experiments"]["eval"] = [eval_item]
+  with pytest.raises(spec.SpecError, match=message):
+    spec.parse_spec(raw)
+
+
 def test_finetune_plan_sources_before_fine_tunes():
   p = spec.plan(spec.load_spec(SWEEPS / "finetune.yaml"))
   seen = set()

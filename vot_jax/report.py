@@ -77,6 +77,17 @@ def _single_of(subset: str) -> str:
   return subset.split("_", 1)[0] + "_single"
 
 
+def cross_pairs(report: str, finetunes: Mapping[str, str]) -> tuple[tuple[str, str], ...]:
+  """The (train subset, test subset) zero-shot evaluations `report` reads
+  besides each model's own test split: a spec's `pairs_for`. `finetunes` maps
+  each subset the models are fine-tuned from to the subset they are tuned on."""
+  if report == "table1":  # each Single model on its object's other backgrounds
+    return tuple((_single_of(s), s) for s in TABLE1_COLUMNS if _single_of(s) != s)
+  if report == "table2":  # both directions of each pair
+    return tuple(p for *_, x, y in TABLE2_PAIRS for p in ((x, y), (y, x)))
+  return tuple(finetunes.items())  # fig5: each curve's size-0 point, the model before tuning
+
+
 def table1_cells(pe: Mapping[tuple[str, str, str], float],
                  variants: Sequence[str]) -> dict[str, dict[str, tuple[float | None, float | None]]]:
   """variant -> subset -> (PE of the model trained on it, GP of the Single

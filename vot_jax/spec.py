@@ -22,6 +22,7 @@ import yaml
 
 from tfds_cloudgripper.subsets import SUBSET_NAMES
 from vot_jax import config as config_lib
+from vot_jax import report as report_lib
 from vot_jax.config import DEFAULT_LR, PRESETS, VARIANTS
 
 REPORTS = ("table1", "table2", "fig5")
@@ -364,7 +365,7 @@ def _eval_groups(raw: Any, groups: Mapping[str, TrainGroup]) -> tuple[EvalGroup,
   for i, item in enumerate(raw):
     where = f"experiments.eval[{i}]"
     item = _require(item, where)
-    _check_keys(item, where, ("train", "self", "pairs"), ("train",))
+    _check_keys(item, where, ("train", "self", "pairs", "pairs_for"), ("train",))
     train = _choice(item["train"], f"{where}.train", tuple(groups))
     group = groups[train]
     trained_on = tuple(group.targets.values()) if group.targets else group.subsets
@@ -377,6 +378,22 @@ def _eval_groups(raw: Any, groups: Mapping[str, TrainGroup]) -> tuple[EvalGroup,
         raise SpecError(f"{where}.pairs[{j}]: expected [train_subset, test_subset]")
       pairs.append((_choice(pair[0], f"{where}.pairs[{j}][0]", trained_on),
                     _choice(pair[1], f"{where}.pairs[{j}][1]", SUBSET_NAMES)))
+    pairs_for = item.get("pairs_for", [])
+    if not isinstance(pairs_for, list):
+      raise SpecError(f"{where}.pairs_for: expected a list of reports, e.g. [table1, table2]")
+    for j, name in enumerate(pairs_for):
+      name = _choice(name, f"{where}.pairs_for[{j}]", REPORTS)
+      finetunes = {src: dst for g in groups.values() if g.source == train
+                   for src, dst in g.targets.items()}
+      needed = report_lib.cross_pairs(name, finetunes)
+      if not needed:
+        raise SpecError(f"{where}.pairs_for[{j}]: {name} needs a train group fine-tuned "
+                        f"from '{train}'")
+      untrained = sorted({src for src, _ in needed} - set(trained_on))
+      if untrained:
+        raise SpecError(f"{where}.pairs_for[{j}]: {name} needs models trained on "
+                        f"{', '.join(untrained)}, which train group '{train}' does not train")
+      pairs += [p for p in needed if p not in pairs]
     if not self_eval and not pairs:
       raise SpecError(f"{where}: nothing to evaluate; set self: true or give pairs")
     result.append(EvalGroup(train, self_eval, tuple(pairs)))
