@@ -134,6 +134,21 @@ def test_learning_curves_plot_against_the_constant(tmp_path):
   assert report.plot_learning_curves({"scratch": {"a": []}}, tmp_path / "none.png") is None
 
 
+def test_many_learning_curves_are_summarised_per_variant(tmp_path):
+  cells = {f"{v}/scratch/s{i}": [(4, 1000.0 + 10 * i, 1000.0), (8, 500.0 + i, 1000.0)]
+           for v in ("maxvit", "swin") for i in range(report.MAX_LABELLED_CURVES)}
+  cells["swin/scratch/late"] = [(12, 400.0, 1000.0)]
+  medians = report.median_ratio_curves(cells)
+  np.testing.assert_allclose(medians["maxvit"], [(4, 1.035, 8), (8, 0.5035, 8)])
+  assert medians["swin"][-1] == (12, 0.4, 1)
+  assert report.plot_learning_curves({"scratch": cells}, tmp_path / "c.png").stat().st_size > 1000
+  tuned = {"maxvit/tune/ball_double_n4": [(2, 900.0, 1000.0)],
+           "maxvit/tune/ball_quintuple_n4": [(2, 700.0, 1000.0)],
+           "maxvit/tune/ball_double_n16": [(8, 600.0, 1000.0)]}
+  assert report.median_ratio_curves(tuned) == {"maxvit n=16": [(8, 0.6, 1)],
+                                               "maxvit n=4": [(2, 0.8, 2)]}
+
+
 def test_simulated_report_says_so():
   text = report.report_markdown(_table1_records() + _table2_records(), name="smoke", group="scratch",
                                 variants=["maxvit"], reports=["table1", "table2"],
