@@ -211,8 +211,8 @@ def abstract_variables(model: VOT, frames: int = 1, batch: int = 1) -> Any:
   return jax.eval_shape(model.init, {"params": jax.random.key(0)}, video)
 
 
-def _flops(compiled: Any) -> float:
-  cost = compiled.cost_analysis()
+def _flops(lowered: jax.stages.Lowered) -> float:
+  cost = lowered.cost_analysis()
   if isinstance(cost, list | tuple):
     cost = cost[0]
   return float(cost["flops"])
@@ -226,8 +226,10 @@ def flops_per_video(
   and batch statistics)}.
 
   At `image_size` (default `model.image_size`), for `batch` videos of `frames` frames. Both
-  functions are compiled for abstract inputs (nothing model-sized is allocated): about half a
-  minute per paper model on CPU.
+  functions are lowered for abstract inputs and analysed before XLA's optimisations: nothing
+  model-sized is allocated and nothing compiles, about 4 s per paper model on CPU instead of
+  20 s. The count is within 5% of the compiled programs' (paper VOT-MaxViT: 855 against 894
+  GFLOP train, 300 against 299 forward), ample for planning a sweep.
   """
   if image_size is not None and image_size != model.image_size:
     model.spatial.check_image_size(image_size)
@@ -252,6 +254,6 @@ def flops_per_video(
 
   params = variables["params"]
   others = {k: v for k, v in variables.items() if k != "params"}
-  fwd = jax.jit(forward).lower(variables, video).compile()
-  bwd = jax.jit(jax.grad(loss)).lower(params, others, video, target).compile()
+  fwd = jax.jit(forward).lower(variables, video)
+  bwd = jax.jit(jax.grad(loss)).lower(params, others, video, target)
   return {"forward": _flops(fwd) / batch, "train": _flops(bwd) / batch}
