@@ -21,11 +21,14 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# One pytest worker per core: a serial run keeps about 1.4 of 2 cores busy (README, make test).
+TEST_WORKERS ?= 2
+
 test: lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal
 
 test-slow: lint
-	$(BIN)/python -m pytest -m ''
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal -m ''
 
 # Every benchmark at its defaults; each prints what it measured (see bench/RESULTS.md).
 bench: $(STAMP)

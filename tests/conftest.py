@@ -1,12 +1,12 @@
 """Session-scoped fixtures shared by the test files that train or evaluate.
 
-Built once per test session: a simulated mini raw tree (ball_single and
-ball_double, 16 train and 5 test recordings each, 64x36 top frames), a data dir
-with ball_single's records at the tiny preset's 64 px and every 8th frame (7 of
-the 50: a quarter of the paper stride's cost per step), one persistent
-compilation cache that the test process and every subprocess share (so only the
-first run of a program compiles it), and one finished tiny training run.
-ball_double is left unbuilt, for the tests that build data on demand.
+Built once per test session (once per worker under pytest-xdist): a simulated mini raw
+tree (ball_single and ball_double, 16 train and 5 test recordings each, 64x36 top frames),
+a data dir with ball_single's records at the tiny preset's 64 px and every 8th frame (7 of
+the 50: a quarter of the paper stride's cost per step), one persistent compilation cache
+that every test process and subprocess shares (so only the first run of a program
+compiles it), and one finished tiny training run. ball_double is left unbuilt, for the
+tests that build data on demand.
 """
 
 from __future__ import annotations
@@ -73,10 +73,15 @@ class Mini:
 @pytest.fixture(scope="session", autouse=True)
 def compilation_cache(tmp_path_factory) -> Path:
   """One persistent compilation cache for the whole session, this process's included: many
-  tests compile the same tiny programs, in process and in subprocesses."""
+  tests compile the same tiny programs, in process, in subprocesses and in the other
+  pytest-xdist workers (JAX writes each entry atomically)."""
   import jax
 
-  path = tmp_path_factory.mktemp("jax_cache")
+  if "PYTEST_XDIST_WORKER" in os.environ:  # the workers' base temp dirs share a parent
+    path = tmp_path_factory.getbasetemp().parent / "jax_cache"
+    path.mkdir(exist_ok=True)
+  else:
+    path = tmp_path_factory.mktemp("jax_cache")
   jax.config.update("jax_compilation_cache_dir", str(path))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
   return path
