@@ -181,7 +181,7 @@ def make_train_step(model: Any,
                         model_state={**state.model_state, **updates}, opt_state=opt_state)
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(p)) for p in jax.tree.leaves(params)]))
     return new, {"loss": loss, "learning_rate": opt_state.hyperparams["learning_rate"],
-                 "grad_norm": optax.global_norm(grads), "params_finite": finite}
+                 "grad_norm": optax.tree.norm(grads), "params_finite": finite}
 
   return step
 
