@@ -62,16 +62,16 @@ def test_cross_pairs_are_exactly_what_the_tables_read():
   assert len(table1) == 13 and len(table2) == 8
   own = [_record("maxvit", s, s, 10.0) for s in SUBSET_NAMES]
   cross = [_record("maxvit", t, s, 50.0) for t, s in table1 + table2]
-  pe = report.pe_lookup(own + cross, "scratch")
-  gps = [gp for s, (_, gp) in report.table1_cells(pe, ["maxvit"])["maxvit"].items()
-         if not s.endswith("_single")]
-  assert gps == [40.0] * 13
-  assert report.table2_cells(pe, ["maxvit"])["maxvit"] == [40.0] * 8
+
+  def gps(records):  # every GP of both tables (Table I's Single columns have none)
+    pe = report.pe_lookup(records, "scratch")
+    table1_gps = [gp for s, (_, gp) in report.table1_cells(pe, ["maxvit"])["maxvit"].items()
+                  if not s.endswith("_single")]
+    return table1_gps + report.table2_cells(pe, ["maxvit"])["maxvit"]
+
+  assert gps(own + cross) == [40.0] * (13 + 8)
   for dropped in range(len(cross)):  # each one is needed
-    pe = report.pe_lookup(own + cross[:dropped] + cross[dropped + 1:], "scratch")
-    cells = report.table1_cells(pe, ["maxvit"])["maxvit"]
-    assert (None in report.table2_cells(pe, ["maxvit"])["maxvit"]
-            or [gp for s, (_, gp) in cells.items() if not s.endswith("_single")].count(None))
+    assert gps(own + cross[:dropped] + cross[dropped + 1:]).count(None) == 1
   assert report.cross_pairs("fig5", {"ball_single": "ball_quintuple"}) == (
       ("ball_single", "ball_quintuple"),)
 
@@ -130,23 +130,31 @@ def test_report_says_in_words_which_cells_do_not_beat_their_constant():
 def test_learning_curves_plot_against_the_constant(tmp_path):
   curves = {"scratch": {"maxvit/scratch/ball_single": [(4, 2500.0, 2000.0), (8, 900.0, 2000.0)],
                         "maxvit/scratch/cube_single": []}}
-  assert report.plot_learning_curves(curves, tmp_path / "c.png").stat().st_size > 1000
-  assert report.plot_learning_curves({"scratch": {"a": []}}, tmp_path / "none.png") is None
+  series = {cell: "maxvit" for cell in curves["scratch"]}
+  assert report.plot_learning_curves(curves, series, tmp_path / "c.png").stat().st_size > 1000
+  assert report.plot_learning_curves({"scratch": {"a": []}}, {"a": "maxvit"},
+                                     tmp_path / "none.png") is None
 
 
 def test_many_learning_curves_are_summarised_per_variant(tmp_path):
   cells = {f"{v}/scratch/s{i}": [(4, 1000.0 + 10 * i, 1000.0), (8, 500.0 + i, 1000.0)]
            for v in ("maxvit", "swin") for i in range(report.MAX_LABELLED_CURVES)}
   cells["swin/scratch/late"] = [(12, 400.0, 1000.0)]
-  medians = report.median_ratio_curves(cells)
+  series = {cell: report.curve_series({"variant": cell.split("/")[0], "finetune_size": None})
+            for cell in cells}
+  medians = report.median_ratio_curves(cells, series)
   np.testing.assert_allclose(medians["maxvit"], [(4, 1.035, 8), (8, 0.5035, 8)])
   assert medians["swin"][-1] == (12, 0.4, 1)
-  assert report.plot_learning_curves({"scratch": cells}, tmp_path / "c.png").stat().st_size > 1000
+  two_panels = {"scratch": cells, "again": dict(cells)}
+  assert report.plot_learning_curves(two_panels, series, tmp_path / "c.png").stat().st_size > 1000
   tuned = {"maxvit/tune/ball_double_n4": [(2, 900.0, 1000.0)],
            "maxvit/tune/ball_quintuple_n4": [(2, 700.0, 1000.0)],
            "maxvit/tune/ball_double_n16": [(8, 600.0, 1000.0)]}
-  assert report.median_ratio_curves(tuned) == {"maxvit n=16": [(8, 0.6, 1)],
-                                               "maxvit n=4": [(2, 0.8, 2)]}
+  sizes = {cell: int(cell.rsplit("_n", 1)[1]) for cell in tuned}
+  series = {cell: report.curve_series({"variant": "maxvit", "finetune_size": n})
+            for cell, n in sizes.items()}
+  assert report.median_ratio_curves(tuned, series) == {"maxvit n=16": [(8, 0.6, 1)],
+                                                       "maxvit n=4": [(2, 0.8, 2)]}
 
 
 def test_simulated_report_says_so():

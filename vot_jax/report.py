@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -353,32 +352,31 @@ def learning_markdown(records: Sequence[Mapping], group: str) -> str:
 MAX_LABELLED_CURVES = 8
 
 
-def curve_series(cell: str) -> str:
-  """The summary line a cell's curve belongs to: its variant, and for a fine-tune (ids end
-  in `_n<set size>`) the set size, so that lines join only runs of the same length."""
-  variant, *_, name = cell.split("/")
-  size = re.fullmatch(r".*_n(\d+)", name)
-  return f"{variant} n={size[1]}" if size else variant
+def curve_series(record: Mapping) -> str:
+  """The summary line the curve of a record's train cell belongs to: its variant, and for
+  a fine-tune its set size, so that lines join only runs of the same length."""
+  size = record.get("finetune_size")
+  return f"{record['variant']} n={size}" if size is not None else record["variant"]
 
 
-def median_ratio_curves(cells: Mapping[str, Sequence[tuple[int, float, float]]]
-                        ) -> dict[str, list[tuple[int, float, int]]]:
-  """series (`curve_series`) -> [(step, median test PE / PE(train mean) over its cells
-  evaluated at that step, how many)], for the cells (`cell id -> [(step, pe,
-  pe_train_mean)]`) of a group."""
+def median_ratio_curves(cells: Mapping[str, Sequence[tuple[int, float, float]]],
+                        series: Mapping[str, str]) -> dict[str, list[tuple[int, float, int]]]:
+  """series -> [(step, median test PE / PE(train mean) over its cells evaluated at that
+  step, how many)], for the cells (`cell id -> [(step, pe, pe_train_mean)]`) of a group;
+  `series` maps each cell id to its series (`curve_series`)."""
   by_step: dict[str, dict[int, list[float]]] = {}
   for cell, points in cells.items():
     for step, pe, baseline in points:
-      by_step.setdefault(curve_series(cell), {}).setdefault(step, []).append(pe / baseline)
+      by_step.setdefault(series[cell], {}).setdefault(step, []).append(pe / baseline)
   return {v: [(step, float(np.median(r)), len(r)) for step, r in sorted(steps.items())]
           for v, steps in sorted(by_step.items())}
 
 
 def plot_learning_curves(curves: Mapping[str, Mapping[str, Sequence[tuple[int, float, float]]]],
-                         path: Path) -> Path | None:
+                         series: Mapping[str, str], path: Path) -> Path | None:
   """Test PE / PE(train-mean constant) against the training step, one panel per train
-  group and one line per cell (`curves`: group -> cell -> [(step, pe, pe_train_mean)]);
-  the constant is the line at 1."""
+  group and one line per cell (`curves`: group -> cell -> [(step, pe, pe_train_mean)];
+  `series`: cell -> `curve_series`); the constant is the line at 1."""
   curves = {g: {c: p for c, p in cells.items() if p} for g, cells in curves.items()}
   curves = {g: cells for g, cells in curves.items() if cells}
   if not curves:
@@ -386,19 +384,19 @@ def plot_learning_curves(curves: Mapping[str, Mapping[str, Sequence[tuple[int, f
   fig = Figure(figsize=(6 * len(curves), 4))
   axes = fig.subplots(1, len(curves), squeeze=False)
   for ax, (group, cells) in zip(axes[0], curves.items(), strict=True):
-    medians = median_ratio_curves(cells)
-    colours = {series: f"C{i}" for i, series in enumerate(medians)}
+    medians = median_ratio_curves(cells, series)
+    colours = {name: f"C{i}" for i, name in enumerate(medians)}
     labelled = len(cells) <= MAX_LABELLED_CURVES
     for cell, points in sorted(cells.items()):
       steps, pes, baselines = zip(*points, strict=True)
       style = ({"marker": ".", "linewidth": 1, "label": cell} if labelled else
-               {"color": colours[curve_series(cell)], "linewidth": 0.7, "alpha": 0.3})
+               {"color": colours[series[cell]], "linewidth": 0.7, "alpha": 0.3})
       ax.plot(steps, np.divide(pes, baselines), **style)
     if not labelled:
-      for series, points in medians.items():
+      for name, points in medians.items():
         steps, ratios, counts = zip(*points, strict=True)
-        ax.plot(steps, ratios, color=colours[series], marker="o", linewidth=2.5,
-                label=f"{series}: median of {max(counts)} cells")
+        ax.plot(steps, ratios, color=colours[name], marker="o", linewidth=2.5,
+                label=f"{name}: median of {max(counts)} cells")
     ax.axhline(1.0, color="black", linestyle="--", linewidth=1.5,
                label="train-mean constant")
     ax.set(title=f"learning curves: {group}", xlabel="training step",

@@ -381,10 +381,10 @@ def _eval_groups(raw: Any, groups: Mapping[str, TrainGroup]) -> tuple[EvalGroup,
     pairs_for = item.get("pairs_for", [])
     if not isinstance(pairs_for, list):
       raise SpecError(f"{where}.pairs_for: expected a list of reports, e.g. [table1, table2]")
+    finetunes = {src: dst for g in groups.values() if g.source == train
+                 for src, dst in g.targets.items()}
     for j, name in enumerate(pairs_for):
       name = _choice(name, f"{where}.pairs_for[{j}]", REPORTS)
-      finetunes = {src: dst for g in groups.values() if g.source == train
-                   for src, dst in g.targets.items()}
       needed = report_lib.cross_pairs(name, finetunes)
       if not needed:
         raise SpecError(f"{where}.pairs_for[{j}]: {name} needs a train group fine-tuned "

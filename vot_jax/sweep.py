@@ -276,11 +276,13 @@ def write_report(spec: Spec, layout: Layout, records: list[dict]) -> Path:
   if path := report.plot_gp_heatmap(records, scratch, variants, plots_dir / "gp_heatmap.png"):
     plots.append(path)
   curves: dict[str, dict[str, list]] = {}
+  series = {}
   for r in records:
     by_cell = curves.setdefault(r["train_group"], {})
     if r["train_cell"] not in by_cell:
       by_cell[r["train_cell"]] = RunDir(layout.cell_dir(r["train_cell"])).read_curve()
-  if path := report.plot_learning_curves(curves, plots_dir / "learning_curves.png"):
+      series[r["train_cell"]] = report.curve_series(r)
+  if path := report.plot_learning_curves(curves, series, plots_dir / "learning_curves.png"):
     plots.append(path)
   plots += _prediction_plots(records, layout, plots_dir)
   text = report.report_markdown(records, name=spec.name, group=scratch, variants=variants,
