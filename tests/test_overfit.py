@@ -9,9 +9,11 @@ misaligned with its video or a broken gradient cannot get there.
 
 Each video keeps its first and last frames (0 and 48 of the 50): the label is the
 whole trajectory's, so the model still has to tie what it sees to the grid, and
-the steps stay cheap. Measured on the idle 2-core machine (2026-12-15): in the default
-suite MaxViT 32 s with its compiles, Swin 39 s; this file alone, with a cold compilation
-cache, 45-49 s and 58-61 s.
+the steps stay cheap. One recipe for every variant: Adam at 2e-3 after 20 warm-up steps,
+cosine decay over MAX_STEPS, gradients clipped to norm 1. Steps to get below TARGET,
+measured 2026-12-15 on the idle 2-core machine (seeds 0, 1, 2): MaxViT 60, 60; MaxViT-2 70;
+MaxViT-2-ref 80; Swin 210, 220, 230, where the earlier per-variant rates (3e-3 for the
+MaxViT variants, 1e-3 clipped for Swin, constant) took MaxViT 80 and Swin 260 and 320.
 """
 
 from __future__ import annotations
@@ -31,13 +33,10 @@ FRAMES = slice(0, None, 6)  # of the mini records' 7 (every 8th frame): frames 0
 MAX_STEPS = 400
 EVAL_EVERY = 10
 TARGET = 0.10  # training-set PE / PE of the training-mean grid
-# Adam's learning rate, and gradient clipping, per variant. Swin, whose raw-pixel patch
-# embedding makes its activations ~100x larger, needs a lower rate, as in the paper (1e-5
-# against 1e-4): at 3e-3 its training PE hovered at 0.86-1.1 of the constant for 400 steps;
-# at 1e-3 with clipping it reached 0.078 at step 400 (bench/RESULTS.md; both measured with
-# the earlier 32-wide tiny preset, whose rates these stay).
-RECIPE = {"maxvit": (3e-3, None), "maxvit2": (3e-3, None), "maxvit2_ref": (3e-3, None),
-          "swin": (1e-3, 1.0)}
+# Swin, whose raw-pixel patch embedding makes its activations ~100x larger, hovered at
+# 0.86-1.1 of the constant for 400 steps at a constant 3e-3 without clipping
+# (bench/RESULTS.md); clipping and the warm-up make one rate fit all four variants.
+RECIPE = {"lr": 2e-3, "grad_clip": 1.0, "warmup_steps": 20, "schedule": "cosine"}
 
 
 @pytest.fixture(scope="module")
@@ -57,11 +56,9 @@ _SLOW = ("maxvit2", "maxvit2_ref")
 @pytest.mark.parametrize("variant", [pytest.param(v, marks=pytest.mark.slow) if v in _SLOW
                                      else v for v in VARIANTS])
 def test_tiny_preset_memorises_eight_videos(variant, memorise_set, tmp_path):
-  lr, clip = RECIPE[variant]
-  config = TrainConfig(workdir=str(tmp_path), variant=variant, preset="tiny", lr=lr,
-                       grad_clip=clip)
+  config = TrainConfig(workdir=str(tmp_path), variant=variant, preset="tiny", **RECIPE)
   model = create_model(variant, "tiny")
-  optimizer = train.make_optimizer(config, config.learning_rate)
+  optimizer = train.make_optimizer(config, train.learning_rate_schedule(config, MAX_STEPS))
   mesh = parallel.make_mesh()
   state = train.init_state(model, optimizer, config.seed, mesh)
   step = train.jit_train_step(train.make_train_step(model, optimizer), state, mesh)
