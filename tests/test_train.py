@@ -274,17 +274,20 @@ _EIGHT_VS_ONE = textwrap.dedent("""
     leaves = lambda t: jax.tree.leaves(jax.tree.map(parallel.to_host, t))
     maxdiff = lambda a, b: max((float(np.abs(x - y).max()) for x, y in zip(leaves(a), leaves(b))),
                                default=0.0)
+    # SGD on 8 and on 1 device compares the step; Adam on 8 also writes the checkpoint. The
+    # loss and BatchNorm's statistics come before the update, so SGD's serve for both.
+    inits = {name: jax.device_get(train.init_state(model, opt, 0, meshes[1]))
+             for name, opt in optimizers.items()}
     out = {}
-    for name, opt in optimizers.items():
-      init = jax.device_get(train.init_state(model, opt, 0, meshes[1]))  # compile init once
-      for n, mesh in meshes.items():
-        state = jax.device_put(init, parallel.replicated(mesh))
-        step = train.jit_train_step(train.make_train_step(model, opt), state, mesh)
-        new, metrics = step(state, parallel.to_global(batch, mesh))
-        out[name, n] = (new, {k: float(v) for k, v in metrics.items()}, init)
-    adam8, adam1 = out["adam", 8], out["adam", 1]
-    grad8 = jax.tree.map(lambda a, b: b - a, leaves(out["sgd", 8][0].params), leaves(init.params))
-    grad1 = jax.tree.map(lambda a, b: b - a, leaves(out["sgd", 1][0].params), leaves(init.params))
+    for name, n in (("adam", 8), ("sgd", 8), ("sgd", 1)):
+      opt, mesh, init = optimizers[name], meshes[n], inits[name]
+      state = jax.device_put(init, parallel.replicated(mesh))
+      step = train.jit_train_step(train.make_train_step(model, opt), state, mesh)
+      new, metrics = step(state, parallel.to_global(batch, mesh))
+      out[name, n] = (new, {k: float(v) for k, v in metrics.items()}, init)
+    adam8, sgd8, sgd1 = out["adam", 8], out["sgd", 8], out["sgd", 1]
+    grad8 = jax.tree.map(lambda a, b: b - a, leaves(sgd8[0].params), leaves(sgd8[2].params))
+    grad1 = jax.tree.map(lambda a, b: b - a, leaves(sgd1[0].params), leaves(sgd1[2].params))
     # A checkpoint written from 8 devices, restored onto 1.
     manager = checkpoint.manager(sys.argv[1], keep=1)
     checkpoint.save(manager, adam8[0], data.DataState(0, 1))
@@ -298,9 +301,9 @@ _EIGHT_VS_ONE = textwrap.dedent("""
                       "grad_diff": maxdiff(grad8, grad1),
                       "grad_max": max(float(np.abs(g).max()) for g in grad1),
                       # BatchNorm's running statistics (MaxViT; none in Swin).
-                      "stats_diff": maxdiff(adam8[0].model_state, adam1[0].model_state),
-                      "stats_moved": maxdiff(adam8[0].model_state, adam8[2].model_state),
-                      "loss8": adam8[1]["loss"], "loss1": adam1[1]["loss"],
+                      "stats_diff": maxdiff(sgd8[0].model_state, sgd1[0].model_state),
+                      "stats_moved": maxdiff(sgd8[0].model_state, sgd8[2].model_state),
+                      "loss8": sgd8[1]["loss"], "loss1": sgd1[1]["loss"],
                       "restored_equal": same, "data_state": ds.to_json(),
                       "restored_devices": len(jax.tree.leaves(restored)[0].sharding.device_set)}))
 """)
