@@ -9,7 +9,7 @@ compiled for abstract inputs (nothing model-sized is allocated) and its
 `memory_analysis()` printed: argument (state + batch), output, alias (outputs written
 over donated arguments), temporary, and total = argument + output - alias + temporary,
 the bytes a device holds while the step runs. `remat on` rematerialises each spatial
-encoder block (`remat_blocks`, nn.remat).
+encoder block (`remat_blocks`: `layers.rematerialised`).
 
 The plan is for the backend it runs on: CPU's fusion and buffer assignment differ from a
 GPU's, so the GPU's numbers come from running this on the GPU (bench/gpu.sh).

@@ -139,7 +139,8 @@ def test_training_mode_uses_dropout_and_updates_batch_stats():
 @pytest.mark.parametrize("variant", ["maxvit", "swin"])
 def test_remat_blocks_changes_memory_not_the_function(variant):
   # One stage of the tiny preset's blocks at 32 px, one temporal layer: quick to compile.
-  small = ({"dims": (16,), "depths": (1,)} if variant == "maxvit" else
+  # MaxViT with the paper's dropout: the recomputation must draw the same masks.
+  small = ({"dims": (16,), "depths": (1,), "dropout": 0.1} if variant == "maxvit" else
            {"depths": (2,), "heads": (2,), "downscaling": (4,)})
   plain, remat = (create_model(variant, "tiny", image_size=32, temporal_depth=1, remat_blocks=r,
                                **small) for r in (False, True))
@@ -149,19 +150,22 @@ def test_remat_blocks_changes_memory_not_the_function(variant):
     jax.tree.structure(variables))
 
   def loss(model, params):
-    out, _ = model.apply({**variables, "params": params}, video, train=True,
-                         rngs={"dropout": _key(1)}, mutable=["batch_stats"])
-    return jnp.mean(out**2)
+    out, updates = model.apply({**variables, "params": params}, video, train=True,
+                               rngs={"dropout": _key(1)}, mutable=["batch_stats"])
+    return jnp.mean(out**2), updates
 
-  grads = {m: jax.jit(jax.grad(functools.partial(loss, m)))(variables["params"])
-           for m in (plain, remat)}
-  for a, b in zip(jax.tree.leaves(grads[plain]), jax.tree.leaves(grads[remat]), strict=True):
+  grads = {m: jax.jit(jax.grad(functools.partial(loss, m), has_aux=True)).lower(
+    variables["params"]).compile() for m in (plain, remat)}
+  (want, want_stats), (got, got_stats) = (grads[m](variables["params"]) for m in (plain, remat))
+  for a, b in zip(jax.tree.leaves((want, want_stats)), jax.tree.leaves((got, got_stats)),
+                  strict=True):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-  # The backward pass recomputes the blocks: the gradient's program holds remat regions.
-  jaxpr = str(jax.make_jaxpr(jax.grad(functools.partial(loss, remat)))(variables["params"]))
+  # The backward pass recomputes the blocks (measured 0.76 of the temporaries for MaxViT,
+  # 0.64 for Swin here; jax.checkpoint alone gave 1.0-1.2 on XLA's CPU backend).
+  temp = {m: grads[m].memory_analysis().temp_size_in_bytes for m in (plain, remat)}
+  assert temp[remat] < 0.85 * temp[plain], temp
+  jaxpr = str(jax.make_jaxpr(jax.grad(lambda p: loss(remat, p)[0]))(variables["params"]))
   assert "checkpoint" in jaxpr or "remat" in jaxpr
-  assert "checkpoint" not in str(jax.make_jaxpr(jax.grad(functools.partial(loss, plain)))(
-    variables["params"]))
 
 
 def test_create_model_errors():

@@ -181,3 +181,34 @@ def posemb_sincos_1d(length: int, dim: int, temperature: float = 10000.0) -> jax
   omega = 1.0 / temperature ** (jnp.arange(half, dtype=jnp.float32) / (half - 1))
   angles = jnp.arange(length, dtype=jnp.float32)[:, None] * omega[None, :]
   return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=1)
+
+
+def rematerialised(block: nn.Module, x: jax.Array, *static: Any) -> jax.Array:
+  """`block(x, *static)`, its activations recomputed in the backward pass instead of stored.
+
+  nn.remat alone (jax.checkpoint) saves no memory on XLA's CPU backend: XLA drops
+  checkpoint's optimisation barriers before it schedules, and then runs every block's
+  recomputation early, beside the forward pass (bench/remat_cpu.py: 1.21x the temporaries
+  of no remat). Here the backward pass first adds 0 times one element of the block's output
+  cotangent to every saved float input, so that no block's recomputation can start before
+  its cotangent exists (0.36x). The gradient is the same; `static` (e.g. `train`) is
+  passed through as Python values.
+  """
+
+  def apply(module: nn.Module, x: jax.Array) -> jax.Array:
+    return module(x, *static)
+
+  recomputed = nn.remat(apply)
+
+  def forward(module: nn.Module, x: jax.Array):
+    return nn.vjp(recomputed, module, x)
+
+  def backward(vjp_fn, g: jax.Array):
+    zero = 0 * jnp.ravel(g)[0]
+
+    def tie(saved: jax.Array) -> jax.Array:
+      return saved + zero.astype(saved.dtype) if jnp.issubdtype(saved.dtype, jnp.floating) else saved
+
+    return jax.tree.map(tie, vjp_fn)(g)
+
+  return nn.custom_vjp(apply, forward_fn=forward, backward_fn=backward)(block, x)

@@ -30,6 +30,7 @@ from vot_jax.models.layers import (
   grid_partition,
   layer_norm,
   relative_position_index,
+  rematerialised,
   torch_bias_init,
   torch_kernel_init,
 )
@@ -55,8 +56,8 @@ class MaxViTConfig:
   # partition; "grid", as the reference's MaxViT-2 does after block attention (see above).
   second_merge: str | None = None
   # Recompute each block's activations in the backward pass instead of storing them
-  # (nn.remat): less training memory for about one more forward pass of the encoder. The
-  # parameters and the function are the same either way.
+  # (layers.rematerialised): less training memory for about one more forward pass of the
+  # encoder. The parameters and the function are the same either way.
   remat_blocks: bool = False
 
   def __post_init__(self):
@@ -361,9 +362,8 @@ class MaxViT(nn.Module):
     # The reference stem has no activation between its two convolutions.
     x = conv(c.stem_dim, 9 * x.shape[-1], 3, stride=2, name="stem_0", **kw)(x)
     x = conv(c.stem_dim, 9 * c.stem_dim, 3, name="stem_1", **kw)(x)
-    # `train` positional: remat treats it as static (argument 2, counting the module).
-    block = nn.remat(MaxViTBlock, static_argnums=(2,)) if c.remat_blocks else MaxViTBlock
     for stage, (dim, depth) in enumerate(zip(c.dims, c.depths, strict=True)):
       for i in range(depth):
-        x = block(dim, i == 0, c, name=f"stage{stage}_block{i}", **kw)(x, train)
+        block = MaxViTBlock(dim, i == 0, c, name=f"stage{stage}_block{i}", **kw)
+        x = rematerialised(block, x, train) if c.remat_blocks else block(x, train)
     return x

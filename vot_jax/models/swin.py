@@ -23,6 +23,7 @@ from vot_jax.models.layers import (
   dense,
   layer_norm,
   relative_position_index,
+  rematerialised,
   torch_bias_init,
   torch_kernel_init,
 )
@@ -38,7 +39,8 @@ class SwinConfig:
   head_dim: int = 32
   window: int = 7
   downscaling: tuple[int, ...] = (4, 2, 2, 2)
-  # Recompute each block's activations in the backward pass (nn.remat); see MaxViTConfig.
+  # Recompute each block's activations in the backward pass (layers.rematerialised); see
+  # MaxViTConfig.
   remat_blocks: bool = False
 
   def __post_init__(self):
@@ -156,7 +158,6 @@ class Swin(nn.Module):
     del train  # The reference Swin has neither dropout nor batch statistics.
     c = self.config
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
-    block = nn.remat(SwinBlock) if c.remat_blocks else SwinBlock
     for stage, (dim, depth, heads, f) in enumerate(
       zip(c.dims, c.depths, c.heads, c.downscaling, strict=True)
     ):
@@ -171,7 +172,8 @@ class Swin(nn.Module):
         **kw,
       )(x)
       for i in range(depth):
-        x = block(
+        block = SwinBlock(
           heads, c.head_dim, c.window, shifted=i % 2 == 1, name=f"stage{stage}_block{i}", **kw
-        )(x)
+        )
+        x = rematerialised(block, x) if c.remat_blocks else block(x)
     return x
