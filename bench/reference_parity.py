@@ -204,13 +204,16 @@ def parity(vot: types.ModuleType, variant: str, frames: int, seed: int) -> dict[
 
 
 def time_both(vot: types.ModuleType, variant: str, frames: int, runs: int, warmup: int,
-              seed: int) -> dict[str, Any]:
-  """Forward + backward s/video of reference and project, alternating, training mode."""
+              seed: int, remat: bool = False) -> dict[str, Any]:
+  """Forward + backward s/video of reference and project, alternating, training mode;
+  `remat`: the project's encoder blocks rematerialised (the same function and variables)."""
   import torch
 
   ref = build_reference(vot, variant, PAPER[variant])
   randomise(ref, seed)
   model, variables = import_torch(variant, state_dict_numpy(ref))
+  if remat:
+    model = create_model(model.variant, "paper", remat_blocks=True)
   video = _video(frames, model.image_size, seed)
   target = np.random.default_rng(seed).random((1, 12, 16)).astype(np.float32)
   ref.train()
@@ -309,6 +312,8 @@ def main() -> int:
   p.add_argument("--warmup", type=int, default=1, help="untimed runs of each first")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--no-timing", action="store_true", help="parity only")
+  p.add_argument("--remat", action="store_true",
+                 help="time the project's model with remat_blocks (the same function)")
   p.add_argument("--no-results", action="store_true",
                  help="do not replace this benchmark's section of bench/RESULTS.md")
   p.add_argument("--write-fixture", type=Path, default=None,
@@ -323,8 +328,9 @@ def main() -> int:
   machine = cpu_description()
   print(f"{machine}; torch {torch.__version__} ({torch.get_num_threads()} threads), "
         f"jax {jax.__version__}; float32, 1 video x {args.frames} frames x 224 px")
+  ours = "vot-jax (remat_blocks)" if args.remat else "vot-jax"
   rows = ["| variant | max rel. logit error | worst stage (rel. error) | reference s/video | "
-          "vot-jax s/video | vot-jax / reference |", "|---|---|---|---|---|---|"]
+          f"{ours} s/video | {ours} / reference |", "|---|---|---|---|---|---|"]
   for variant in args.variants:
     r = parity(vot, variant, args.frames, args.seed)
     worst = max(r["stages"], key=r["stages"].get)
@@ -338,10 +344,10 @@ def main() -> int:
       name += f"; corrected maxvit2 on its weights: {r['corrected_maxvit2_logits']:.1e}"
     cells = [name, f"{r['logits']:.1e}", f"{worst} {r['stages'][worst]:.1e}"]
     if not args.no_timing:
-      t = time_both(vot, variant, args.frames, args.runs, args.warmup, args.seed)
+      t = time_both(vot, variant, args.frames, args.runs, args.warmup, args.seed, args.remat)
       ref_s, ours_s = statistics.median(t["reference"]), statistics.median(t["vot_jax"])
       print(f"  forward+backward s/video, median of {args.runs}: reference {ref_s:.2f} "
-            f"({', '.join(f'{x:.2f}' for x in t['reference'])}), vot-jax {ours_s:.2f} "
+            f"({', '.join(f'{x:.2f}' for x in t['reference'])}), {ours} {ours_s:.2f} "
             f"({', '.join(f'{x:.2f}' for x in t['vot_jax'])}; compile {t['compile_s']:.0f} s)"
             f" -> {ours_s / ref_s:.2f}x the reference's time", flush=True)
       cells += [f"{ref_s:.2f}", f"{ours_s:.2f}", f"{ours_s / ref_s:.2f}"]
