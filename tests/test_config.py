@@ -34,6 +34,10 @@ def test_config_is_validated_and_defaults_follow_the_paper():
   assert a.identity() == b.identity()
   cos = [TrainConfig(workdir="w", schedule="cosine", epochs=e).identity() for e in (3, 9)]
   assert cos[0] != cos[1]  # the cosine schedule's length depends on the epochs
+  # remat changes what is trained (the same gradients, other roundings) but, off, leaves the
+  # identity of every run and sweep cell made before the option as it was.
+  assert "remat" not in a.identity()
+  assert TrainConfig(workdir="w1", remat=True).identity() == {**a.identity(), "remat": True}
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -51,9 +55,9 @@ def test_every_field_is_a_flag_with_the_fields_default():
 def test_flags_parse_into_the_config():
   args = _parser().parse_args([
     "--workdir", "w", "--model", "swin", "--subset", "ball_single", "--lr", "1e-3",
-    "--grad-clip", "1", "--max-train-examples", "8", "--overwrite", "--no-progress"])
+    "--grad-clip", "1", "--max-train-examples", "8", "--overwrite", "--no-progress", "--remat"])
   cfg = TrainConfig(**vars(args))
-  assert cfg.variant == "swin" and cfg.lr == 1e-3 and cfg.grad_clip == 1.0
+  assert cfg.variant == "swin" and cfg.lr == 1e-3 and cfg.grad_clip == 1.0 and cfg.remat
   assert cfg.max_train_examples == 8 and cfg.overwrite and not cfg.progress
   with pytest.raises(SystemExit):  # --variant is required on the command line
     _parser().parse_args(["--workdir", "w", "--subset", "ball_single"])

@@ -7,6 +7,7 @@ with one persistent compilation cache, so only the first run pays for compiling.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -226,6 +227,14 @@ def test_init_from_starts_from_another_runs_final_variables(mini, tiny_run, tmp_
   saved = json.loads((tuned / "config.json").read_text())["config"]
   assert saved["init_from"] == os.path.relpath(w, tuned) and "workdir" not in saved
   assert evaluate.load_trained(tuned)[2]["init_from"] == str(w)
+
+
+def test_remat_reaches_the_model_a_run_trains(mini, tmp_path):
+  args = train_cli.build_parser().parse_args(mini.train_args(tmp_path / "w", "--remat")[3:])
+  config = dataclasses.replace(TrainConfig(**vars(args)), workdir=str(tmp_path / "w"))
+  assert train._setup(config).model.spatial.remat_blocks
+  plain = dataclasses.replace(config, remat=False, workdir=str(tmp_path / "plain"))
+  assert not train._setup(plain).model.spatial.remat_blocks
 
 
 def test_head_init_mean_starts_at_the_train_mean_constant(mini, tmp_path):

@@ -90,6 +90,9 @@ class TrainConfig:
   grad_clip: float | None = _setting(None, "clip gradients' global norm", above=0)
   precision: str = _setting("float32", "compute dtype; parameters and optimizer state stay "
                             "float32", choices=PRECISIONS, sweep=True)
+  remat: bool = _setting(False, "recompute each encoder block in the backward pass instead of "
+                        "storing its activations: about half the paper preset's training "
+                        "memory (MaxViT), a third (Swin-T); the same gradients", sweep=True)
   frame_stride: int = _setting(FRAME_STRIDE, "keep top-camera frames 0, k, 2k, .. of the 50 "
                                "(2: the paper's 25; the label is the same at any stride)",
                                minimum=1, maximum=50, sweep=True)
@@ -140,6 +143,8 @@ class TrainConfig:
     d["lr"] = self.learning_rate
     if self.schedule != "constant":  # the schedule's length depends on it
       d["epochs"] = self.epochs
+    if not self.remat:  # runs and sweeps made before the option keep their identity
+      del d["remat"]
     return d
 
 

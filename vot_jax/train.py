@@ -249,7 +249,8 @@ def _setup(config: TrainConfig) -> _Setup:
   mesh = parallel.make_mesh()
   parallel.local_batch_size(config.batch_size, mesh)
   run = prepare_workdir(config)
-  model = create_model(config.variant, config.preset, dtype=config.precision)
+  model = create_model(config.variant, config.preset, dtype=config.precision,
+                       remat_blocks=config.remat)
   sources = [data.open_split(config.subset, split, image_size=model.image_size,
                              data_dir=config.data_dir, frame_stride=config.frame_stride)
              for split in ("train", "test")]
