@@ -1,4 +1,4 @@
-"""Why rematerialisation saves no memory in XLA CPU's plan, on a toy: a chain of blocks.
+"""Why jax.checkpoint alone saves no memory in XLA CPU's plan, on a toy: a chain of blocks.
 
     .venv/bin/python bench/remat_cpu.py [--blocks 8] [--layers 4] [--rows 4096] [--width 512]
 
@@ -6,11 +6,11 @@ The gradient of `blocks` blocks of `layers` tanh(x @ W) layers, compiled three w
 each program's temporary bytes from `memory_analysis()`:
 
 - plain: the backward pass reads every layer's stored activation;
-- jax.checkpoint per block (what `nn.remat`, and so `remat_blocks`, does): each block is
-  recomputed from its input in the backward pass;
+- jax.checkpoint per block (what `nn.remat` does, and `remat_blocks` did until 2026-12-15):
+  each block is recomputed from its input in the backward pass;
 - the same recomputation in a custom VJP whose backward adds 0 * one element of the
   cotangent to the saved input first, so that the recomputation cannot start before the
-  block's cotangent exists.
+  block's cotangent exists (what `layers.rematerialised`, and so `remat_blocks`, does).
 
 It also prints how many optimisation barriers (jax.checkpoint's guard against CSE) each
 program has before and after XLA's optimisation, and checks that the gradients are equal.

@@ -229,7 +229,7 @@ def test_init_from_starts_from_another_runs_final_variables(mini, tiny_run, tmp_
   assert evaluate.load_trained(tuned)[2]["init_from"] == str(w)
 
 
-def test_remat_reaches_the_model_a_run_trains(mini, tmp_path):
+def test_remat_flag_reaches_the_runs_model(mini, tmp_path):
   args = train_cli.build_parser().parse_args(mini.train_args(tmp_path / "w", "--remat")[3:])
   config = dataclasses.replace(TrainConfig(**vars(args)), workdir=str(tmp_path / "w"))
   assert train._setup(config).model.spatial.remat_blocks

@@ -161,11 +161,13 @@ def test_remat_blocks_changes_memory_not_the_function(variant):
                   strict=True):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
   # The backward pass recomputes the blocks (measured 0.76 of the temporaries for MaxViT,
-  # 0.64 for Swin here; jax.checkpoint alone gave 1.0-1.2 on XLA's CPU backend).
+  # 0.64 for Swin here; jax.checkpoint alone gave 1.0 on XLA's CPU backend).
   temp = {m: grads[m].memory_analysis().temp_size_in_bytes for m in (plain, remat)}
   assert temp[remat] < 0.85 * temp[plain], temp
   jaxpr = str(jax.make_jaxpr(jax.grad(lambda p: loss(remat, p)[0]))(variables["params"]))
   assert "checkpoint" in jaxpr or "remat" in jaxpr
+  assert "checkpoint" not in str(jax.make_jaxpr(jax.grad(lambda p: loss(plain, p)[0]))(
+    variables["params"]))
 
 
 def test_create_model_errors():
