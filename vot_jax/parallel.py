@@ -69,8 +69,8 @@ def keep_freed_host_memory() -> bool:
   XLA:CPU allocates each execution's temporary buffer afresh (5.3 GB for one 25-frame video
   through VOT-Swin-T's training step, 13 GB through VOT-MaxViT's). By default glibc serves
   every allocation over 32 MB with mmap and returns it with munmap, so each step page-faults
-  the whole buffer again (Swin-T: 1.3 million faults, 3.5-4.7 s of kernel time in a 10 s step;
-  MaxViT: 3.4 million, 26-30 s in 36 s; bench/RESULTS.md). Here every thread allocates from
+  the whole buffer again (Swin-T: 1.3 million faults, 2-5 s of kernel time in an 8-11 s step;
+  MaxViT: 3.4 million, 14-30 s in 29-38 s; bench/RESULTS.md). Here every thread allocates from
   the one main heap (a thread's own arena would still map anything over 64 MB), never by
   mmap, and the heap is never trimmed, so each step reuses the last step's pages. The process
   keeps its peak host memory until it exits, as a GPU allocator keeps its pool.
