@@ -151,7 +151,6 @@ def main(argv: Sequence[str] | None = None) -> int:
   p.add_argument("--summarize", default=None, metavar="JSONL",
                  help="only print the summary of the rows in this file (of several runs)")
   args = p.parse_args(argv)
-  parallel.keep_freed_host_memory()  # as the project's commands run
   if args.summarize:
     with open(args.summarize) as f:
       print_summary([json.loads(line) for line in f], args.limit_gb)

@@ -181,7 +181,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     help="GPU bf16 dense peak, when the device kind is not known",
   )
   args = parser.parse_args(argv)
-  parallel.keep_freed_host_memory()  # as the project's commands run
   gpu = jax.default_backend() == "gpu" if args.gpu is None else args.gpu
   if gpu and jax.default_backend() != "gpu":
     parser.error(f"--gpu: JAX's default backend is {jax.default_backend()}, not gpu")

@@ -47,7 +47,6 @@ import jax.numpy as jnp
 import numpy as np
 from machine import cpu_description
 
-from vot_jax import parallel
 from vot_jax.models import create_model
 from vot_jax.models.import_torch import export_torch, import_torch, random_variables
 
@@ -319,14 +318,7 @@ def main() -> int:
                  help="do not replace this benchmark's section of bench/RESULTS.md")
   p.add_argument("--write-fixture", type=Path, default=None,
                  help="write the test fixture (names, shapes, small-model logits) and exit")
-  p.add_argument("--default-malloc", action="store_true",
-                 help="leave glibc's malloc as it is; by default both models run with freed "
-                 "memory kept for reuse, as the project's commands run "
-                 "(parallel.keep_freed_host_memory)")
   args = p.parse_args()
-  malloc = "glibc default malloc" if args.default_malloc else "freed memory kept"
-  if not args.default_malloc:
-    parallel.keep_freed_host_memory()  # before torch and JAX start their threads
   import torch
 
   vot = load_reference(args.ref_dir)
@@ -335,7 +327,7 @@ def main() -> int:
     return 0
   machine = cpu_description()
   print(f"{machine}; torch {torch.__version__} ({torch.get_num_threads()} threads), "
-        f"jax {jax.__version__}; float32, 1 video x {args.frames} frames x 224 px; {malloc}")
+        f"jax {jax.__version__}; float32, 1 video x {args.frames} frames x 224 px")
   ours = "vot-jax (remat_blocks)" if args.remat else "vot-jax"
   rows = ["| variant | max rel. logit error | worst stage (rel. error) | reference s/video | "
           f"{ours} s/video | {ours} / reference |", "|---|---|---|---|---|---|"]
@@ -368,7 +360,7 @@ def main() -> int:
               f"forward + backward in training mode, median of {args.runs} after "
               f"{args.warmup} warm-up, alternating")
     header = (f"{datetime.date.today()}, {machine}; torch {torch.__version__}, jax "
-              f"{jax.__version__}, float32, one video of {args.frames} x 224 x 224, {malloc}; parity on "
+              f"{jax.__version__}, float32, one video of {args.frames} x 224 x 224; parity on "
               f"randomised reference weights (eval mode, max |ours - reference| / max "
               f"|reference|); {timing}.\n\n`{command}`")
     write_results(rows, header)

@@ -95,7 +95,6 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--manual-dir", default=None,
                  help="raw recordings (default: simulate into a temp dir)")
   args = p.parse_args(argv)
-  parallel.keep_freed_host_memory()  # as the project's commands run
 
   mesh = parallel.make_mesh()
   model = create_model(args.variant, args.preset, dtype=args.precision)

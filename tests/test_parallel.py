@@ -86,36 +86,3 @@ def test_two_processes_assemble_one_global_batch():
     assert r["devices"] == 4 and r["shape"] == [8, 1] and r["local"] == 4
     assert r["rows"] == [0, 1, 2, 3, 10, 11, 12, 13]
     assert r["sum"] == sum(r["rows"])
-
-
-# Runs a program with a large temporary (a cumulative sum of a dot's output: XLA fuses a dot
-# into a plain reduction, leaving no temporary) three times; prints whether the setting took,
-# the page faults of the last run and the temporary's size.
-_FAULTS = textwrap.dedent("""
-    import resource, sys
-    from vot_jax import parallel
-    kept = sys.argv[1] == "keep" and parallel.keep_freed_host_memory()
-    import jax, jax.numpy as jnp
-    a = jnp.ones((4096, 64), jnp.float32)
-    f = jax.jit(lambda a: jnp.max(jnp.cumsum(a @ a.T, axis=0))).lower(a).compile()
-    for _ in range(2):
-      f(a).block_until_ready()
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    f(a).block_until_ready()
-    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-    print(kept, faults, f.memory_analysis().temp_size_in_bytes)
-""")
-
-
-def test_kept_host_memory_is_reused_without_page_faults():
-  runs = {}
-  for mode in ("keep", "default"):
-    out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True,
-                         check=True, timeout=120).stdout.split()
-    assert out[0] == ("True" if mode == "keep" else "False")
-    runs[mode] = int(out[1]), int(out[2]) // os.sysconf("SC_PAGE_SIZE")
-  (kept, pages), (default, _) = runs["keep"], runs["default"]
-  assert pages > 16384, runs  # over glibc's 32 MB mmap threshold
-  # glibc's default maps each large temporary afresh; kept, the heap serves it again.
-  assert default > pages / 2, runs
-  assert kept < pages / 20, runs

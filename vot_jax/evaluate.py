@@ -240,7 +240,6 @@ def main(argv: Sequence[str] | None = None) -> int:
   config_lib.add_flags(parser, ("data_dir", "manual_dir", "workers"))  # as training has them
   args = parser.parse_args(argv)
   quiet_tfds_notices()
-  parallel.keep_freed_host_memory()
   parallel.initialize_distributed()
   try:
     summary = evaluate_workdir(args.workdir, args.subset, data_dir=args.data_dir,

@@ -1,5 +1,4 @@
-"""Devices: one mesh over every device (axis "data"), shardings, multi-host start, and the
-host allocator of a training process.
+"""Devices: one mesh over every device (axis "data"), shardings, multi-host start.
 
 The same code runs on one CPU device, on eight forced CPU devices
 (`XLA_FLAGS=--xla_force_host_platform_device_count=8`), on eight GPUs and on
@@ -8,7 +7,6 @@ several hosts: the batch is split along "data", everything else is replicated.
 
 from __future__ import annotations
 
-import ctypes
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -57,34 +55,6 @@ def initialize_distributed() -> bool:
   else:
     jax.distributed.initialize()  # jax reads the SLURM / Open MPI variables itself
   return True
-
-
-# glibc mallopt(3) parameters.
-_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
-
-
-def keep_freed_host_memory() -> bool:
-  """Makes glibc's malloc keep freed memory for reuse instead of handing it back to the OS.
-
-  XLA:CPU allocates each execution's temporary buffer afresh (5.3 GB for one 25-frame video
-  through VOT-Swin-T's training step, 13 GB through VOT-MaxViT's). By default glibc serves
-  every allocation over 32 MB with mmap and returns it with munmap, so each step page-faults
-  the whole buffer again (Swin-T: 1.3 million faults, 2-5 s of kernel time in an 8-11 s step;
-  MaxViT: 3.4 million, 14-30 s in 29-38 s; bench/RESULTS.md). Here every thread allocates from
-  the one main heap (a thread's own arena would still map anything over 64 MB), never by
-  mmap, and the heap is never trimmed, so each step reuses the last step's pages. The process
-  keeps its peak host memory until it exits, as a GPU allocator keeps its pool.
-
-  Call before JAX starts its CPU backend: threads take their arena at their first allocation.
-  Returns False where the C library has no mallopt (not glibc); nothing changes there.
-  """
-  try:
-    mallopt = ctypes.CDLL(None).mallopt
-  except AttributeError:
-    return False
-  mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-  settings = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, -1))
-  return all(mallopt(param, value) == 1 for param, value in settings)
 
 
 def make_mesh(devices: list[jax.Device] | None = None) -> Mesh:

@@ -572,7 +572,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"wrote {write_report(spec, layout, records)} from {len(records)} evaluations")
     return 0
   workdir.mkdir(parents=True, exist_ok=True)
-  parallel.keep_freed_host_memory()
   enable_compilation_cache(workdir / "jax_cache")
   try:
     failures = run(spec, p, layout, full, retry_failed=not args.no_retry_failed)

@@ -34,7 +34,6 @@ def main(argv: Sequence[str] | None = None) -> int:
   from vot_jax.rundir import WorkdirMismatchError
 
   quiet_tfds_notices()
-  parallel.keep_freed_host_memory()
   parallel.initialize_distributed()
   try:
     config = config_lib.TrainConfig(**vars(args))
