@@ -7,8 +7,16 @@ import platform
 import subprocess
 
 
+def malloc_description() -> str:
+  """glibc's malloc settings from the environment: on the CPU they change a training step's
+  time and peak memory (bench/RESULTS.md, "Host memory, continued")."""
+  tunables = os.environ.get("GLIBC_TUNABLES")
+  return f"GLIBC_TUNABLES={tunables}" if tunables else "glibc malloc defaults"
+
+
 def cpu_description() -> str:
-  """CPU model, core count and load average (the machine is shared: say how busy)."""
+  """CPU model, core count, load average (the machine is shared: say how busy) and the
+  malloc settings."""
   model = platform.processor() or "unknown CPU"
   try:
     out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
@@ -17,4 +25,4 @@ def cpu_description() -> str:
   except (OSError, subprocess.CalledProcessError, StopIteration):
     pass
   load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-  return f"{model}, {os.cpu_count()} cores, load average {load}"
+  return f"{model}, {os.cpu_count()} cores, load average {load}; {malloc_description()}"
