@@ -2,8 +2,8 @@
 
     .venv/bin/python bench/learning.py [--variant maxvit] [--subset ball_single]
         [--train 256] [--test 64] [--epochs 10] [--batch-size 8] [--lr 3e-3]
-        [--warmup-steps 20] [--schedule cosine] [--frame-stride 2] [--head-init random]
-        [--workdir DIR]
+        [--warmup-steps 20] [--schedule cosine] [--grad-clip NORM] [--frame-stride 2]
+        [--head-init random] [--workdir DIR]
 
 Simulates `--train` + `--test` recordings of one subset (small frames), trains
 the tiny preset with `vot_jax.train` exactly as a user would (the streaming
@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--lr", type=float, default=3e-3)
   p.add_argument("--warmup-steps", type=int, default=20)
   p.add_argument("--schedule", default="cosine", choices=config_lib.SCHEDULES)
+  p.add_argument("--grad-clip", type=float, default=None, help="clip gradients' global norm")
   p.add_argument("--frame-stride", type=int, default=config_lib.FRAME_STRIDE,
                  help="keep top-camera frames 0, k, 2k, .. of the 50 (2: the paper's 25)")
   p.add_argument("--head-init", default="random", choices=config_lib.HEAD_INITS)
@@ -64,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         workdir=str(root / "run"), variant=args.variant, preset="tiny", subset=args.subset,
         data_dir=str(records), epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
-        schedule=args.schedule, head_init=args.head_init, seed=args.seed,
+        schedule=args.schedule, grad_clip=args.grad_clip, head_init=args.head_init, seed=args.seed,
         frame_stride=args.frame_stride, eval_every=1, progress=False)
     start = time.perf_counter()
     result = train.train(config)
@@ -73,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
   print(f"machine: {cpu_description()}")
   settings = {k: v for k, v in dataclasses.asdict(config).items()
               if k in ("variant", "preset", "subset", "epochs", "batch_size", "lr",
-                       "warmup_steps", "schedule", "head_init", "seed", "frame_stride")}
+                       "warmup_steps", "schedule", "grad_clip", "head_init", "seed", "frame_stride")}
   print(f"recipe: {json.dumps(settings)}; {args.train} train / {args.test} test recordings")
   print(f"simulate + build: {simulated:.0f} s; train + evaluate: {trained:.0f} s")
   print(f"constants on the test split: zeros PE {result['pe_zeros']:.0f}, "
