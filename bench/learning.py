@@ -1,15 +1,16 @@
 """Does VOT learn? Test PE and skill against training steps, beside the constants.
 
-    .venv/bin/python bench/learning.py [--variant maxvit] [--subset ball_single]
+    .venv/bin/python bench/learning.py [--variant maxvit] [--preset tiny] [--subset ball_single]
         [--train 256] [--test 64] [--epochs 10] [--batch-size 8] [--lr 3e-3]
         [--warmup-steps 20] [--schedule cosine] [--grad-clip NORM] [--frame-stride 2]
         [--head-init random] [--workdir DIR]
 
 Simulates `--train` + `--test` recordings of one subset (small frames), trains
-the tiny preset with `vot_jax.train` exactly as a user would (the streaming
-pipeline, checkpoints, a test PE after every epoch), and prints the learning
-curve: test PE, the PE of predicting the training split's mean grid and of
-predicting zeros on the same test videos, and skill = 1 - PE / PE(train mean).
+the tiny preset (or `--preset tiny32`, its 32 px frames) with `vot_jax.train`
+exactly as a user would (the streaming pipeline, checkpoints, a test PE after
+every epoch), and prints the learning curve: test PE, the PE of predicting the
+training split's mean grid and of predicting zeros on the same test videos, and
+skill = 1 - PE / PE(train mean).
 A model learned only where skill is clearly above 0.
 """
 
@@ -29,12 +30,14 @@ from tfds_cloudgripper.simulate import simulate_dataset
 from tfds_cloudgripper.subsets import get_subset
 from vot_jax import config as config_lib
 from vot_jax import data, train
+from vot_jax.models import create_model
 from vot_jax.rundir import RunDir
 
 
 def main(argv: list[str] | None = None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--variant", default="maxvit", choices=config_lib.VARIANTS)
+  p.add_argument("--preset", default="tiny", choices=("tiny", "tiny32"))
   p.add_argument("--subset", default="ball_single")
   p.add_argument("--train", type=int, default=256, help="simulated training recordings")
   p.add_argument("--test", type=int, default=64, help="simulated test recordings")
@@ -58,11 +61,12 @@ def main(argv: list[str] | None = None) -> int:
     simulate_dataset(raw, [get_subset(args.subset)], n_train=args.train, n_test=args.test,
                      seed=args.seed, top_size=(128, 72), bottom_size=(160, 120), workers=2,
                      progress=False)
-    data.build_if_missing(args.subset, image_size=64, data_dir=str(records), manual_dir=str(raw),
-                          frame_stride=args.frame_stride)
+    image_size = create_model(args.variant, args.preset).image_size
+    data.build_if_missing(args.subset, image_size=image_size, data_dir=str(records),
+                          manual_dir=str(raw), frame_stride=args.frame_stride)
     simulated = time.perf_counter() - start
     config = config_lib.TrainConfig(
-        workdir=str(root / "run"), variant=args.variant, preset="tiny", subset=args.subset,
+        workdir=str(root / "run"), variant=args.variant, preset=args.preset, subset=args.subset,
         data_dir=str(records), epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
         schedule=args.schedule, grad_clip=args.grad_clip, head_init=args.head_init, seed=args.seed,

@@ -65,6 +65,18 @@ def test_tiny_shapes_and_fields(variant):
     assert feats.shape == (2, t, 8, model.spatial.out_dim)
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_tiny32_is_the_tiny_model_on_32_px_frames(variant):
+  tiny, small = create_model(variant, "tiny"), create_model(variant, "tiny32")
+  assert small.image_size == 32
+  tiny_vars, small_vars = abstract_variables(tiny), abstract_variables(small)
+  # The same parameters (a tiny run's weights start or evaluate a tiny32 one).
+  assert jax.tree.map(lambda a: a.shape, small_vars) == jax.tree.map(lambda a: a.shape,
+                                                                     tiny_vars)
+  video = jax.ShapeDtypeStruct((2, 7, 32, 32, 3), jnp.uint8)
+  assert jax.eval_shape(small.apply, small_vars, video).shape == (2, 12, 16)
+
+
 def test_forward_is_deterministic_and_takes_uint8_or_float():
   _, init, variables, apply = _tiny("swin")
   video = _video()

@@ -25,7 +25,7 @@ from tfds_cloudgripper.subsets import SUBSET_NAMES
 # and the paper's column as it ran; "maxvit2" is the corrected one.
 DEFAULT_LR = {"maxvit": 1e-4, "maxvit2": 1e-4, "maxvit2_ref": 1e-4, "swin": 1e-5}
 VARIANTS = tuple(DEFAULT_LR)
-PRESETS = ("paper", "tiny")
+PRESETS = ("paper", "tiny", "tiny32")
 PRECISIONS = ("float32", "bfloat16")
 SCHEDULES = ("constant", "cosine")
 # Where training examples come from each step: "none" streams (decodes every epoch), "host"
@@ -70,7 +70,7 @@ class TrainConfig:
   variant: str = _setting("maxvit", "the model family member", choices=VARIANTS,
                           flag_required=True, aliases=("--model",))
   preset: str = _setting("paper", "paper: the paper's sizes (224 px); tiny: <1M parameters, "
-                         "64 px", choices=PRESETS)
+                         "64 px; tiny32: the tiny model on 32 px frames", choices=PRESETS)
   subset: str = _setting("ball_single", "sub-dataset, e.g. ball_single", choices=SUBSET_NAMES,
                          flag_required=True)
   data_dir: str = _setting(factory=default_data_dir, help="prepared datasets "

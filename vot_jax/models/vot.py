@@ -138,6 +138,12 @@ _CONFIGS: dict[tuple[str, str], dict[str, Any]] = {
   },
   ("swin", "tiny"): {**_TINY, "spatial": _SWIN_TINY},
 }
+# tiny32: the tiny models on 32x32 frames (maps of 8x8 and 4x4; MaxViT's last-stage block and
+# grid partitions then coincide). On simulated cube_single its learning curve per step is the
+# tiny preset's (best 0.881 of the train-mean constant at step 832 for both) at about a third
+# of the step time (bench/RESULTS.md, "Smaller frames").
+_CONFIGS.update({(variant, "tiny32"): {**_CONFIGS[(variant, "tiny")], "image_size": 32}
+                 for variant in VARIANTS})
 
 # The encoder fields that make a MaxViT variant what it is: overrides may not change them.
 _DEFINING = {
@@ -160,7 +166,7 @@ def allowed_overrides(variant: str) -> tuple[str, ...]:
 
 
 def create_model(variant: str, preset: str = "paper", **overrides: Any) -> VOT:
-  """The VOT model `variant` (one of VARIANTS) at `preset` ("paper", "tiny").
+  """The VOT model `variant` (one of VARIANTS) at `preset` ("paper", "tiny", "tiny32").
 
   Overrides replace single sizes, e.g. `create_model("swin", "tiny", dtype="bfloat16",
   window=2, temporal_depth=1)`: top-level fields, encoder config fields, and temporal config
