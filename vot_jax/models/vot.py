@@ -139,9 +139,9 @@ _CONFIGS: dict[tuple[str, str], dict[str, Any]] = {
   ("swin", "tiny"): {**_TINY, "spatial": _SWIN_TINY},
 }
 # tiny32: the tiny models on 32x32 frames (maps of 8x8 and 4x4; MaxViT's last-stage block and
-# grid partitions then coincide). On simulated cube_single its learning curve per step is the
-# tiny preset's (best 0.881 of the train-mean constant at step 832 for both) at about a third
-# of the step time (bench/RESULTS.md, "Smaller frames").
+# grid partitions then coincide). On simulated cube_single and ball_single its learning curves
+# followed the tiny preset's within 0.01-0.03 of the train-mean constant, in a quarter to a
+# third of the time (bench/RESULTS.md, "Longer on cube_single, Swin, and smaller frames").
 _CONFIGS.update({(variant, "tiny32"): {**_CONFIGS[(variant, "tiny")], "image_size": 32}
                  for variant in VARIANTS})
 
