@@ -78,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
   print(f"machine: {cpu_description()}")
   settings = {k: v for k, v in dataclasses.asdict(config).items()
               if k in ("variant", "preset", "subset", "epochs", "batch_size", "lr",
-                       "warmup_steps", "schedule", "grad_clip", "head_init", "seed", "frame_stride")}
+                       "warmup_steps", "schedule", "grad_clip", "head_init", "seed",
+                       "frame_stride")}
   print(f"recipe: {json.dumps(settings)}; {args.train} train / {args.test} test recordings")
   print(f"simulate + build: {simulated:.0f} s; train + evaluate: {trained:.0f} s")
   print(f"constants on the test split: zeros PE {result['pe_zeros']:.0f}, "
