@@ -34,6 +34,24 @@ from vot_jax.models import create_model
 from vot_jax.rundir import RunDir
 
 
+def prepare_records(root: Path, subset: str, *, n_train: int, n_test: int, seed: int,
+                    image_size: int, frame_stride: int) -> Path:
+  """root/records, with `subset` built into it from recordings simulated into root/raw
+  (small frames) unless those records are already there."""
+  raw, records = root / "raw", root / "records"
+  try:
+    data.open_split(subset, "train", image_size=image_size, data_dir=str(records),
+                    frame_stride=frame_stride)
+    return records
+  except data.NotPreparedError:
+    pass
+  simulate_dataset(raw, [get_subset(subset)], n_train=n_train, n_test=n_test, seed=seed,
+                   top_size=(128, 72), bottom_size=(160, 120), workers=2, progress=False)
+  data.build_if_missing(subset, image_size=image_size, data_dir=str(records),
+                        manual_dir=str(raw), frame_stride=frame_stride)
+  return records
+
+
 def main(argv: list[str] | None = None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--variant", default="maxvit", choices=config_lib.VARIANTS)
@@ -56,14 +74,11 @@ def main(argv: list[str] | None = None) -> int:
   args = p.parse_args(argv)
   with tempfile.TemporaryDirectory() as tmp:
     root = args.workdir or Path(tmp)
-    raw, records = root / "raw", root / "records"
     start = time.perf_counter()
-    simulate_dataset(raw, [get_subset(args.subset)], n_train=args.train, n_test=args.test,
-                     seed=args.seed, top_size=(128, 72), bottom_size=(160, 120), workers=2,
-                     progress=False)
-    image_size = create_model(args.variant, args.preset).image_size
-    data.build_if_missing(args.subset, image_size=image_size, data_dir=str(records),
-                          manual_dir=str(raw), frame_stride=args.frame_stride)
+    records = prepare_records(root, args.subset, n_train=args.train, n_test=args.test,
+                              seed=args.seed,
+                              image_size=create_model(args.variant, args.preset).image_size,
+                              frame_stride=args.frame_stride)
     simulated = time.perf_counter() - start
     config = config_lib.TrainConfig(
         workdir=str(root / "run"), variant=args.variant, preset=args.preset, subset=args.subset,
