@@ -3,14 +3,15 @@ encoder read by a head that keeps the map's layout, and for a plain CNN read bot
 
     .venv/bin/python bench/learning_controls.py --workdir DIR [--subset cube_single]
         [--train 512] [--test 128] [--seed 3] [--preset tiny32] [--frame-stride 8]
-        [--steps 300] [--batch-size 8] [--lr 2e-3] [--eval-every 50]
+        [--steps 300] [--batch-size 8] [--lr 2e-3] [--eval-every 50] [--head-start mean]
         [--models vot encoder+flatten cnn+flatten cnn+mean]
 
 Recordings and records are made as `bench/learning.py` makes them (and reused from
 `--workdir`). Every model trains in memory on the decoded split with the same recipe: Adam,
 linear warm-up over 30 steps then cosine decay to `--steps`, the project's loss (PE of the
-batch), batches in the same order; every model's output layer starts at the training split's
-mean grid with its random kernel scaled by 0.01, so none pays for unlearning a random start.
+batch), batches in the same order; with `--head-start mean` (the default) every model's output layer
+starts at the training split's mean grid with its random kernel scaled by 0.01, so none pays
+for unlearning a random start (`random`: each model's own initialisation).
 The models:
 
 - vot: the project's VOT at `--preset` (encoder -> TokenLearner -> temporal stack -> mean
@@ -110,7 +111,9 @@ def curve(model: nn.Module, train: tuple, test: tuple, args: argparse.Namespace)
   (x_train, y_train), (x_test, y_test) = train, test
   mean_grid = y_train.mean(axis=0)
   variables = dict(model.init(jax.random.PRNGKey(args.seed), x_train[:1]))
-  params = start_at_mean(variables.pop("params"), mean_grid)
+  params = variables.pop("params")
+  if args.head_start == "mean":
+    params = start_at_mean(params, mean_grid)
   warmup = min(30, args.steps // 2)
   schedule = optax.join_schedules(
       [optax.linear_schedule(0.0, args.lr, warmup),
@@ -167,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--batch-size", type=int, default=8)
   p.add_argument("--lr", type=float, default=2e-3)
   p.add_argument("--eval-every", type=int, default=50)
+  p.add_argument("--head-start", default="mean", choices=("mean", "random"))
   p.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
   args = p.parse_args(argv)
   image_size = create_model(args.variant, args.preset).image_size
@@ -177,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
   print(f"machine: {cpu_description()}")
   print(f"{args.subset}: {len(train[0])} train / {len(test[0])} test videos of "
         f"{train[0].shape[1]} frames at {image_size} px; {args.variant} {args.preset}; "
-        f"batch {args.batch_size}, Adam {args.lr:g}, {args.steps} steps")
+        f"batch {args.batch_size}, Adam {args.lr:g}, {args.steps} steps, "
+        f"head start {args.head_start}")
   results = {}
   for name in args.models:
     start = time.perf_counter()
