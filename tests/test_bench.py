@@ -1,4 +1,5 @@
-"""bench/gpu.sh keeps working where no GPU is lent: its --dry-run runs every stage on CPU."""
+"""Benchmarks keep working: bench/gpu.sh's --dry-run runs every stage on CPU where no GPU is
+lent, and bench/learning_controls.py prints its comparison table."""
 
 from __future__ import annotations
 
@@ -26,3 +27,23 @@ def test_gpu_sh_dry_run_runs_every_stage_and_prints_the_summary(cpu_env, tmp_pat
   assert "end to end, --cache device" in summary and "swin        float32   on " in summary
   assert "8 steps: mean loss of the first" in summary
   assert os.path.exists(tmp_path / "run" / "result.json")
+
+
+@pytest.mark.slow  # about a minute on 2 cores: a small simulation and four compiles
+def test_learning_controls_prints_a_ratio_per_model_and_evaluation(cpu_env, tmp_path):
+  models = ["vot", "encoder+flatten", "cnn+flatten", "cnn+mean"]
+  cmd = [sys.executable, str(ROOT / "bench" / "learning_controls.py"), "--workdir",
+         str(tmp_path), "--train", "8", "--test", "4", "--steps", "4", "--eval-every", "2",
+         "--models", *models]
+  proc = subprocess.run(cmd, env=dict(cpu_env, PYTHONPATH=str(ROOT)), capture_output=True,
+                        text=True, timeout=600, cwd=ROOT)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  assert "| step | " + " | ".join(models) + " |" in proc.stdout
+  rows = [line for line in proc.stdout.splitlines() if line.startswith(("| 2 |", "| 4 |"))]
+  assert len(rows) == 2, proc.stdout
+  for row in rows:
+    cells = row.strip("|").split("|")[1:]
+    assert len(cells) == len(models)
+    for cell in cells:  # "test (training)": both ratios to the constant, positive and finite
+      test, train = (float(x.strip(" ()")) for x in cell.split())
+      assert 0 < test < 100 and 0 < train < 100, row
