@@ -7,13 +7,15 @@ then the PE in eval mode on the same videos, which must fall below 10% of the
 PE of predicting their mean grid. A model that ignores its input, a label
 misaligned with its video or a broken gradient cannot get there.
 
-Each video keeps its first and last frames (0 and 48 of the 50): the label is the
-whole trajectory's, so the model still has to tie what it sees to the grid, and
-the steps stay cheap. One recipe for every variant: Adam at 2e-3 after 20 warm-up steps,
-cosine decay over MAX_STEPS, gradients clipped to norm 1. Steps to get below TARGET,
-measured 2026-12-15 on the idle 2-core machine (seeds 0, 1, 2): MaxViT 60, 60; MaxViT-2 70;
-MaxViT-2-ref 80; Swin 210, 220, 230, where the earlier per-variant rates (3e-3 for the
-MaxViT variants, 1e-3 clipped for Swin, constant) took MaxViT 80 and Swin 260 and 320.
+Each video keeps its first frame (0 of the 50): the label is the whole trajectory's, so
+the model still has to tie what it sees to the grid, and the steps stay cheap. One recipe
+for every variant: Adam at 2e-3 after 20 warm-up steps, cosine decay over MAX_STEPS,
+gradients clipped to norm 1. Steps to get below TARGET on the idle 2-core AMD EPYC
+(2026-12-17, seeds 0, 1): MaxViT 60, 60; Swin 210, 190; Swin's test 31-33 s alone against
+47 s with frames 0 and 48, which took as many steps (2026-12-15, Intel Xeon, seeds 0, 1, 2:
+MaxViT 60, 60; MaxViT-2 70; MaxViT-2-ref 80; Swin 210, 220, 230; the earlier per-variant
+rates, 3e-3 for the MaxViT variants and 1e-3 clipped for Swin, took MaxViT 80 and Swin 260
+and 320).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from vot_jax.config import VARIANTS, TrainConfig
 from vot_jax.models import create_model
 
 VIDEOS = 8
-FRAMES = slice(0, None, 6)  # of the mini records' 7 (every 8th frame): frames 0 and 48
+FRAMES = slice(0, 1)  # of the mini records' 7 (every 8th frame): frame 0
 MAX_STEPS = 400
 EVAL_EVERY = 10
 TARGET = 0.10  # training-set PE / PE of the training-mean grid
