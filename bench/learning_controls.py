@@ -7,9 +7,9 @@ encoder read by a head that keeps the map's layout, and for a plain CNN read bot
         [--models vot encoder+flatten cnn+flatten cnn+mean]
 
 Recordings and records are made as `bench/learning.py` makes them (and reused from
-`--workdir`). Every model trains in memory on the decoded split with the same recipe: Adam,
-linear warm-up over 30 steps then cosine decay to `--steps`, the project's loss (PE of the
-batch), batches in the same order; with `--head-start mean` (the default) every model's output layer
+`--workdir`). Every model trains in memory on the decoded split with the same recipe and the
+project's train step: Adam, linear warm-up over 30 steps then cosine decay to `--steps`, the
+project's loss (PE of the batch), batches in the same order; with `--head-start mean` (the default) every model's output layer
 starts at the training split's mean grid with its random kernel scaled by 0.01, so none pays
 for unlearning a random start (`random`: each model's own initialisation).
 The models:
@@ -36,15 +36,16 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from learning import prepare_records
 from machine import cpu_description
 
-from vot_jax import data, evaluate
-from vot_jax.config import GRID
+from vot_jax import data, evaluate, parallel
+from vot_jax import train as train_lib
+from vot_jax.config import GRID, TrainConfig
 from vot_jax.models import create_model
-from vot_jax.models.maxvit import MaxViT, MaxViTConfig
-from vot_jax.models.swin import Swin
+from vot_jax.models.maxvit import MaxViTConfig
+from vot_jax.models.swin import SwinConfig
+from vot_jax.models.vot import spatial_encoder
 
 MODELS = ("vot", "encoder+flatten", "cnn+flatten", "cnn+mean")
 CELLS = GRID[0] * GRID[1]
@@ -59,14 +60,13 @@ def flatten_head(maps: jax.Array) -> jax.Array:
 
 
 class EncoderFlatten(nn.Module):
-  spatial: MaxViTConfig | object
+  spatial: MaxViTConfig | SwinConfig
 
   @nn.compact
   def __call__(self, video: jax.Array, train: bool = False) -> jax.Array:
     b, t = video.shape[:2]
-    encoder = MaxViT if isinstance(self.spatial, MaxViTConfig) else Swin
-    maps = encoder(self.spatial)(video.reshape(b * t, *video.shape[2:]).astype(jnp.float32),
-                                 train=train)
+    frames = video.reshape(b * t, *video.shape[2:]).astype(jnp.float32)
+    maps = spatial_encoder(self.spatial)(frames, train=train)
     return flatten_head(maps.reshape(b, t, *maps.shape[1:]))
 
 
@@ -107,52 +107,44 @@ def start_at_mean(params: dict, mean_grid: np.ndarray) -> dict:
 
 
 def curve(model: nn.Module, train: tuple, test: tuple, args: argparse.Namespace) -> list:
-  """[(step, test PE / constant, training PE / constant)] every `args.eval_every` steps."""
+  """[(step, test PE / constant, training PE / constant)] every `args.eval_every` steps, with
+  the project's optimizer, state and train step (`vot_jax.train`), as `vot_jax.train` runs."""
   (x_train, y_train), (x_test, y_test) = train, test
   mean_grid = y_train.mean(axis=0)
   variables = dict(model.init(jax.random.PRNGKey(args.seed), x_train[:1]))
-  params = variables.pop("params")
   if args.head_start == "mean":
-    params = start_at_mean(params, mean_grid)
-  warmup = min(30, args.steps // 2)
-  schedule = optax.join_schedules(
-      [optax.linear_schedule(0.0, args.lr, warmup),
-       optax.cosine_decay_schedule(args.lr, args.steps - warmup)], [warmup])
-  optimizer = optax.adam(schedule)
-  opt_state = optimizer.init(params)
+    variables["params"] = start_at_mean(variables["params"], mean_grid)
+  # Only the optimizer is read from it; nothing is written to the workdir.
+  config = TrainConfig(workdir=str(args.workdir), lr=args.lr, warmup_steps=30, schedule="cosine",
+                       seed=args.seed)
+  optimizer = train_lib.make_optimizer(config,
+                                       train_lib.learning_rate_schedule(config, args.steps))
+  mesh = parallel.make_mesh(jax.devices()[:1])
+  state = train_lib.init_state(model, optimizer, args.seed, mesh, variables=variables)
+  step = train_lib.jit_train_step(train_lib.make_train_step(model, optimizer), state, mesh)
+  predict = jax.jit(lambda variables, video: model.apply(variables, video, train=False))
 
-  @jax.jit
-  def step(params, model_state, opt_state, video, label):
-    def loss_fn(p):
-      pred, updates = model.apply({"params": p, **model_state}, video, train=True,
-                                  mutable=["batch_stats"])
-      return evaluate.prediction_error(pred, label), updates
+  def scorer(video: np.ndarray, label: np.ndarray):
+    constant = evaluate.prediction_error(np.broadcast_to(mean_grid, label.shape), label)
 
-    (_, updates), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-    deltas, opt_state = optimizer.update(grads, opt_state, params)
-    return optax.apply_updates(params, deltas), {**model_state, **updates}, opt_state
+    def ratio(variables) -> float:
+      pred = np.concatenate([predict(variables, video[i:i + 64])
+                             for i in range(0, len(video), 64)])
+      return float(evaluate.prediction_error(pred, label) / constant)
+    return ratio
 
-  predict = jax.jit(lambda params, model_state, video: model.apply(
-      {"params": params, **model_state}, video, train=False))
-
-  def ratio(params, model_state, video, label) -> float:
-    pred = np.concatenate([predict(params, model_state, video[i:i + 64])
-                           for i in range(0, len(video), 64)])
-    return float(evaluate.prediction_error(pred, label)
-                 / evaluate.prediction_error(np.broadcast_to(mean_grid, label.shape), label))
-
+  test_ratio, train_ratio = scorer(x_test, y_test), scorer(x_train[:128], y_train[:128])
   order = np.random.default_rng(args.seed)
   queue = np.zeros(0, int)
   points = []
   for i in range(1, args.steps + 1):
     if len(queue) < args.batch_size:
       queue = np.concatenate([queue, order.permutation(len(x_train))])
-    batch, queue = queue[:args.batch_size], queue[args.batch_size:]
-    params, variables, opt_state = step(params, variables, opt_state, x_train[batch],
-                                        y_train[batch])
+    rows, queue = queue[:args.batch_size], queue[args.batch_size:]
+    batch = parallel.to_global({"video": x_train[rows], "label": y_train[rows]}, mesh)
+    state, _ = step(state, batch)
     if i % args.eval_every == 0 or i == args.steps:
-      points.append((i, ratio(params, variables, x_test, y_test),
-                     ratio(params, variables, x_train[:128], y_train[:128])))
+      points.append((i, test_ratio(state.variables()), train_ratio(state.variables())))
   return points
 
 

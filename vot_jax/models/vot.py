@@ -45,6 +45,11 @@ from vot_jax.models.temporal import TemporalConfig, TemporalTransformer
 from vot_jax.models.token_learner import TokenLearner
 
 
+def spatial_encoder(config: MaxViTConfig | SwinConfig, **kw: Any) -> MaxViT | Swin:
+  """The per-frame encoder module that `config` describes: (N, S, S, 3) -> (N, h, w, C)."""
+  return (MaxViT if isinstance(config, MaxViTConfig) else Swin)(config, **kw)
+
+
 class VOT(nn.Module):
   """Video (B, T, S, S, 3), uint8 or float in 0..255 -> (B, 12, 16) float32."""
 
@@ -59,8 +64,7 @@ class VOT(nn.Module):
 
   def setup(self):
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
-    encoder = MaxViT if isinstance(self.spatial, MaxViTConfig) else Swin
-    self.encoder = encoder(self.spatial, **kw)
+    self.encoder = spatial_encoder(self.spatial, **kw)
     self.token_learner = TokenLearner(self.num_tokens, self.token_learner_ff_mult, **kw)
     # The temporal stack and head always compute in float32: their keys and values are
     # projected from the un-normalised residual stream (as the reference), so attention logits
