@@ -51,7 +51,8 @@ class CacheDoesNotFitError(ValueError):
 
 
 def _mib(n: float) -> str:
-  return f"{n / 2**20:,.0f} MiB"
+  mib = n / 2**20
+  return f"{mib:,.0f} MiB" if mib >= 10 else f"{mib:.2g} MiB"  # a small split is not "0 MiB"
 
 
 def check_fits(*, cache_bytes: int, step_bytes: int, free_bytes: int, where: str,
