@@ -2,8 +2,9 @@
 
 Built once per test session (once per worker under pytest-xdist): a simulated mini raw
 tree (ball_single and ball_double, 16 train and 5 test recordings each, 64x36 top frames),
-a data dir with ball_single's records at the tiny preset's 64 px and every 8th frame (7 of
-the 50: a quarter of the paper stride's cost per step), one persistent compilation cache
+a data dir with ball_single's records at 32 px (the tiny32 preset: the tiny models on a
+quarter of the pixels, a quarter less CPU per run than 64 px) and every 8th frame (7 of the
+50: a quarter of the paper stride's cost per step), one persistent compilation cache
 that every test process and subprocess shares (so only the first run of a program
 compiles it), and one finished tiny training run. ball_double is left unbuilt, for the
 tests that build data on demand.
@@ -20,11 +21,12 @@ from pathlib import Path
 
 import pytest
 
-# The frame stride of the mini records.
+# The frame size and stride of the mini records.
+MINI_SIZE = 32
 MINI_STRIDE = 8
-# The tiny run every training test starts from: tiny Swin, 2 epochs of 4 steps, a test PE
+# The tiny run every training test starts from: tiny Swin on 32 px frames, 2 epochs of 4 steps, a test PE
 # after each epoch (so a kill can land in an evaluation too).
-TINY_RUN = ("--model", "swin", "--preset", "tiny", "--subset", "ball_single", "--epochs", "2",
+TINY_RUN = ("--model", "swin", "--preset", "tiny32", "--subset", "ball_single", "--epochs", "2",
             "--batch-size", "4", "--checkpoint-every", "2", "--log-every", "1", "--eval-every",
             "1", "--frame-stride", str(MINI_STRIDE), "--no-progress")
 
@@ -106,7 +108,7 @@ def mini(tmp_path_factory, cpu_env) -> Mini:
   simulate_dataset(raw, [get_subset("ball_single"), get_subset("ball_double")], n_train=16,
                    n_test=5, seed=0, top_size=(64, 36), bottom_size=(160, 120), progress=False)
   records = tmp_path_factory.mktemp("mini_records")
-  data.build_if_missing("ball_single", image_size=64, data_dir=str(records),
+  data.build_if_missing("ball_single", image_size=MINI_SIZE, data_dir=str(records),
                         manual_dir=str(raw), frame_stride=MINI_STRIDE)
   return Mini(raw, records, cpu_env)
 

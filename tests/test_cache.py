@@ -16,7 +16,7 @@ import time
 import jax
 import numpy as np
 import pytest
-from conftest import MINI_STRIDE
+from conftest import MINI_SIZE, MINI_STRIDE
 
 from vot_jax import cache, data, parallel, train, train_cli
 from vot_jax.config import TrainConfig
@@ -96,10 +96,10 @@ def test_a_split_that_does_not_fit_stops_before_decoding(mini, tmp_path, monkeyp
   monkeypatch.setattr(cache, "decode_rows", lambda *a, **k: decoded.append(1))
   with pytest.raises(cache.CacheDoesNotFitError) as e:
     train.train(config)
-  # 16 videos of 7 x 64 x 64 x 3 bytes and 12 x 16 float32 labels, on one device.
+  # 16 videos of 7 x 32 x 32 x 3 bytes and 12 x 16 float32 labels, on one device.
   frames = len(range(0, 50, MINI_STRIDE))
-  needed = 16 * (frames * 64 * 64 * 3 + 12 * 16 * 4)
-  assert f"needs 1 MiB per device ({needed:,} bytes)" in str(e.value)
+  needed = 16 * (frames * MINI_SIZE**2 * 3 + 12 * 16 * 4)
+  assert f"needs {needed / 2**20:.2g} MiB per device ({needed:,} bytes)" in str(e.value)
   assert "only 1 MiB (1,048,576 bytes) is free" in str(e.value)
   assert "--cache none (streaming)" in str(e.value)
   assert not decoded and not list((w / "checkpoints").glob("[0-9]*"))

@@ -9,7 +9,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import MINI_STRIDE
+from conftest import MINI_SIZE, MINI_STRIDE
 
 from vot_jax import data, evaluate, parallel
 from vot_jax.rundir import RunDir
@@ -60,8 +60,8 @@ def test_a_run_is_evaluated_on_the_frames_it_trained_on(mini, tmp_path):
   # evaluation must read those records, not the mini records that sit beside them.
   result = mini.train_result(tmp_path / "run", "--frame-stride", "25", "--epochs", "1")
   assert RunDir(tmp_path / "run").read_config()["frame_stride"] == 25
-  source = data.open_split("ball_single", "test", image_size=64, data_dir=str(mini.data),
-                           frame_stride=25)
+  source = data.open_split("ball_single", "test", image_size=MINI_SIZE,
+                           data_dir=str(mini.data), frame_stride=25)
   assert np.asarray(source[0]["video"]).shape[0] == 2
   line = evaluate.evaluate_workdir(str(tmp_path / "run"), "ball_single",
                                    data_dir=str(mini.data))
@@ -71,9 +71,9 @@ def test_a_run_is_evaluated_on_the_frames_it_trained_on(mini, tmp_path):
 def test_every_test_video_counts_once_whatever_the_batch(trained):
   mesh = parallel.make_mesh()
   model, variables, config = evaluate.load_trained(trained["workdir"], mesh)
-  assert config["variant"] == "swin" and model.image_size == 64
-  source = data.open_split("ball_single", "test", image_size=64, data_dir=str(trained["data"]),
-                           frame_stride=MINI_STRIDE)
+  assert config["variant"] == "swin" and model.image_size == MINI_SIZE
+  source = data.open_split("ball_single", "test", image_size=MINI_SIZE,
+                           data_dir=str(trained["data"]), frame_stride=MINI_STRIDE)
   mean = np.zeros((12, 16), np.float32)
   whole = evaluate.evaluate(model, variables, source, 8, mesh, train_mean=mean)  # 5 + 3 padding
   single = evaluate.evaluate(model, variables, source, 1, mesh, train_mean=mean)
@@ -85,10 +85,10 @@ def test_every_test_video_counts_once_whatever_the_batch(trained):
 
 def test_every_evaluation_scores_the_constants_beside_the_model(trained):
   run = trained["workdir"]
-  train = data.open_split("ball_single", "train", image_size=64, data_dir=str(trained["data"]),
-                           frame_stride=MINI_STRIDE)
-  test = data.open_split("ball_single", "test", image_size=64, data_dir=str(trained["data"]),
-                           frame_stride=MINI_STRIDE)
+  train = data.open_split("ball_single", "train", image_size=MINI_SIZE,
+                          data_dir=str(trained["data"]), frame_stride=MINI_STRIDE)
+  test = data.open_split("ball_single", "test", image_size=MINI_SIZE,
+                         data_dir=str(trained["data"]), frame_stride=MINI_STRIDE)
   mean = np.mean([train[i]["label"] for i in range(len(train))], axis=0)
   labels = np.stack([test[i]["label"] for i in range(len(test))]).astype(np.float64)
   pe_of = lambda grid: float(np.mean((255 * labels - 255 * grid) ** 2))  # noqa: E731

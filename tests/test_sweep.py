@@ -36,7 +36,7 @@ SPEC = {
       "bottom_size": [160, 120],
     },
   },
-  "models": {"preset": "tiny", "variants": {"maxvit": {"lr": 1e-3}}},
+  "models": {"preset": "tiny32", "variants": {"maxvit": {"lr": 1e-3}}},
   # Every 8th frame: 7 per video, a quarter of the paper stride's cost per step.
   "training": {"epochs": 1, "batch_size": 4, "checkpoint_every": 1, "frame_stride": 8},
   "experiments": {

@@ -1,7 +1,7 @@
 """Training: schedule, hashing, the CLI end to end, and its faults.
 
 The end-to-end tests run `python -m vot_jax.train` in subprocesses on the session's
-shared mini data (tests/conftest.py: tiny Swin, 64 px frames, 16 training videos),
+shared mini data (tests/conftest.py: tiny Swin, 32 px frames, 16 training videos),
 with one persistent compilation cache, so only the first run pays for compiling.
 """
 
@@ -21,7 +21,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import MINI_STRIDE
+from conftest import MINI_SIZE, MINI_STRIDE
 
 from vot_jax import checkpoint, train, train_cli
 from vot_jax.config import TrainConfig
@@ -396,11 +396,11 @@ def test_the_command_builds_missing_data_and_train_only_opens_it(mini, tmp_path,
   argv = mini.train_args(tmp_path / "w", "--data-dir", str(data_dir))[3:]
   at = argv.index("--manual-dir")
   assert train_cli.main(argv[:at] + argv[at + 2:]) == 1  # nothing to build from
-  assert "ball_single is not prepared at image size 64" in capsys.readouterr().err
+  assert f"ball_single is not prepared at image size {MINI_SIZE}" in capsys.readouterr().err
   assert not data_dir.exists()
   trained = []
   monkeypatch.setattr(train, "train", lambda config: trained.append(config) or {})
   assert train_cli.main(argv) == 0
-  assert len(data.open_split("ball_single", "train", image_size=64, data_dir=str(data_dir),
-                             frame_stride=MINI_STRIDE)) == 16
+  assert len(data.open_split("ball_single", "train", image_size=MINI_SIZE,
+                             data_dir=str(data_dir), frame_stride=MINI_STRIDE)) == 16
   assert trained[0].data_dir == str(data_dir)
