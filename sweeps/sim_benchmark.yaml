@@ -1,39 +1,40 @@
 # A medium simulated benchmark (issue 10): Tables I and II and Fig. 5 for VOT-MaxViT and
-# VOT-MaxViT-2 (finding iv compares them), tiny preset, 256 training and 48 test recordings
-# per subset, 160 steps per model: sized for 2 hours on 2 cores (about 12 minutes of
-# simulation, then about 10 training videos a second). A second sweep process on the same
-# 2 cores does not help: one tiny step already keeps them busy (measured: 4.9 videos/s
-# each for two processes side by side).
+# VOT-MaxViT-2 (finding iv compares them), the tiny models on 32 px frames (tiny32), 480
+# training and 64 test recordings per subset, 480 steps per model: sized for 2 hours on 2
+# cores (about 13 minutes of simulation, then about 0.27 s a step). A second sweep process
+# on the same 2 cores does not help: one tiny step already keeps them busy.
 #   python -m vot_jax.sweep sweeps/sim_benchmark.yaml
-# The recipe is bench/learning.py's (bench/RESULTS.md, "Does VOT learn at small scale?"):
-# at 128-384 steps those runs were at 0.98-1.09 of the train-mean constant, so expect cells
-# near their constants, not the paper's skill.
+# The recipe is bench/learning.py's and bench/learning_controls.py's (bench/RESULTS.md, "Does
+# VOT learn at small scale?"): 32 px frames learn as fast per step as 64 px at a third of the
+# cost, and VOT learns from its random head (a mean start stalls it). Those runs were at
+# 0.90-0.95 of the train-mean constant after ~500 steps, so expect skill of about 0.05-0.1,
+# not the paper's.
 name: sim_benchmark
 data:
   builder: cloudgripper_push
   data_dir: ../runs/data_sim_benchmark
   simulate:
     subsets: all
-    train: 256
-    test: 48
+    train: 480
+    test: 64
     seed: 1
     top_size: [128, 72]
     bottom_size: [160, 120]
     workers: 2
 models:
-  preset: tiny
+  preset: tiny32
   variants:
     maxvit: {lr: 2.0e-3}
     maxvit2: {lr: 2.0e-3}
 training:
-  epochs: 5  # 32 steps of 8 videos each
+  epochs: 8  # 60 steps of 8 videos each
   batch_size: 8
   schedule: cosine
   warmup_steps: 30
   precision: float32
   seed: 0
-  checkpoint_every: 64
-  eval_every: 2  # the learning curves: a test PE every 64 steps
+  checkpoint_every: 120
+  eval_every: 2  # the learning curves: a test PE every 120 steps
   frame_stride: 8
 experiments:
   train:
