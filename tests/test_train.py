@@ -261,21 +261,18 @@ _EIGHT_VS_ONE = textwrap.dedent("""
     import json, sys
     import jax, numpy as np, optax
     from vot_jax import checkpoint, data, parallel, train
-    from vot_jax.config import TrainConfig
     from vot_jax.models import create_model
 
     variant = sys.argv[2]
-    cfg = TrainConfig(workdir="unused", variant=variant, preset="tiny", lr=1e-3)
     # Smaller than tiny (one stage, 32 px), to compile quickly; the step is the same code.
     # MaxViT keeps its dropout and BatchNorm: both must see the batch as one on 8 devices.
     smaller = ({"depths": (2,), "heads": (1,), "downscaling": (4,)} if variant == "swin"
                else {"dims": (16,), "depths": (1,)})
     model = create_model(variant, "tiny", image_size=32, temporal_depth=1, **smaller)
-    # Adam as training runs it, and SGD at lr 1, whose update is minus the gradient: Adam
-    # divides each gradient by its own size, so a gradient that is float noise (a bias before
-    # BatchNorm: exactly zero in exact arithmetic) moves its parameter by about lr either way.
-    optimizers = {"adam": train.make_optimizer(cfg, train.learning_rate_schedule(cfg, 10)),
-                  "sgd": optax.inject_hyperparams(optax.sgd)(learning_rate=1.0)}
+    # SGD at lr 1, whose update is minus the gradient (Adam divides each gradient by its own
+    # size, so a gradient that is float noise, a bias before BatchNorm, would move its
+    # parameter by about lr either way). Adam on 8 devices trains in tests/test_cache.py.
+    optimizer = optax.inject_hyperparams(optax.sgd)(learning_rate=1.0)
     rng = np.random.default_rng(0)
     batch = {"video": rng.integers(0, 256, (8, 25, 32, 32, 3), dtype=np.uint8),
              "label": (rng.random((8, 12, 16)) < 0.2).astype(np.float32)}
@@ -283,30 +280,25 @@ _EIGHT_VS_ONE = textwrap.dedent("""
     leaves = lambda t: jax.tree.leaves(jax.tree.map(parallel.to_host, t))
     maxdiff = lambda a, b: max((float(np.abs(x - y).max()) for x, y in zip(leaves(a), leaves(b))),
                                default=0.0)
-    # SGD on 8 and on 1 device compares the step; Adam on 8 also writes the checkpoint. The
-    # loss and BatchNorm's statistics come before the update, so SGD's serve for both.
-    inits = {name: jax.device_get(train.init_state(model, opt, 0, meshes[1]))
-             for name, opt in optimizers.items()}
+    # The step on 8 and on 1 device; the one on 8 also writes the checkpoint.
+    init = jax.device_get(train.init_state(model, optimizer, 0, meshes[1]))
     out = {}
-    for name, n in (("adam", 8), ("sgd", 8), ("sgd", 1)):
-      opt, mesh, init = optimizers[name], meshes[n], inits[name]
+    for n, mesh in meshes.items():
       state = jax.device_put(init, parallel.replicated(mesh))
-      step = train.jit_train_step(train.make_train_step(model, opt), state, mesh)
+      step = train.jit_train_step(train.make_train_step(model, optimizer), state, mesh)
       new, metrics = step(state, parallel.to_global(batch, mesh))
-      out[name, n] = (new, {k: float(v) for k, v in metrics.items()}, init)
-    adam8, sgd8, sgd1 = out["adam", 8], out["sgd", 8], out["sgd", 1]
+      out[n] = (new, {k: float(v) for k, v in metrics.items()}, init)
+    sgd8, sgd1 = out[8], out[1]
     grad8 = jax.tree.map(lambda a, b: b - a, leaves(sgd8[0].params), leaves(sgd8[2].params))
     grad1 = jax.tree.map(lambda a, b: b - a, leaves(sgd1[0].params), leaves(sgd1[2].params))
     # A checkpoint written from 8 devices, restored onto 1.
     manager = checkpoint.manager(sys.argv[1], keep=1)
-    checkpoint.save(manager, adam8[0], data.DataState(0, 1))
-    mesh1 = parallel.make_mesh(jax.devices()[:1])
-    restored, ds = checkpoint.restore(manager, 1, train.abstract_state(model, optimizers["adam"],
-                                                                      mesh1))
+    checkpoint.save(manager, sgd8[0], data.DataState(0, 1))
+    restored, ds = checkpoint.restore(manager, 1, train.abstract_state(model, optimizer,
+                                                                      meshes[1]))
     manager.close()
-    same = all(np.array_equal(a, b) for a, b in zip(leaves(restored), leaves(adam8[0])))
+    same = all(np.array_equal(a, b) for a, b in zip(leaves(restored), leaves(sgd8[0])))
     print(json.dumps({"devices": jax.device_count(),
-                      "update": maxdiff(adam8[0].params, adam8[2].params),
                       "grad_diff": maxdiff(grad8, grad1),
                       "grad_max": max(float(np.abs(g).max()) for g in grad1),
                       # BatchNorm's running statistics (MaxViT; none in Swin).
@@ -332,7 +324,6 @@ def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(mini,
   assert proc.returncode == 0, proc.stderr[-3000:]
   r = json.loads(proc.stdout.strip().splitlines()[-1])
   assert r["devices"] == 8
-  assert r["update"] > 5e-4  # Adam's step moved the parameters (lr 1e-3)
   # The same gradient on 8 devices and on 1, up to the order of float sums: measured 1.1e-5 of
   # the largest for tiny Swin, whose raw-pixel tokens are large (5e-5 on 7 frames); a
   # sharding error would be of the gradient's own size.
