@@ -1,14 +1,14 @@
 # A medium simulated benchmark (issue 10): Tables I and II and Fig. 5 for VOT-MaxViT and
 # VOT-MaxViT-2 (finding iv compares them), the tiny models on 32 px frames (tiny32), 480
 # training and 64 test recordings per subset, 480 steps per model: sized for 2 hours on 2
-# cores (about 13 minutes of simulation, then about 0.27 s a step). A second sweep process
-# on the same 2 cores does not help: one tiny step already keeps them busy.
+# cores (measured: 1 h 30 min on a 2-core AMD EPYC, about 13 minutes of it simulation when
+# alone, 1.7 min a scratch model). A second sweep process on the same 2 cores does not help:
+# one tiny step already keeps them busy.
 #   python -m vot_jax.sweep sweeps/sim_benchmark.yaml
 # The recipe is bench/learning.py's and bench/learning_controls.py's (bench/RESULTS.md, "Does
 # VOT learn at small scale?"): 32 px frames learn as fast per step as 64 px at a third of the
-# cost, and VOT learns from its random head (a mean start stalls it). Those runs were at
-# 0.90-0.95 of the train-mean constant after ~500 steps, so expect skill of about 0.05-0.1,
-# not the paper's.
+# cost, and VOT learns from its random head (a mean start stalls it). Its run here: every
+# self cell below its train-mean constant, median 0.94 (docs/sim_benchmark/report.md).
 name: sim_benchmark
 data:
   builder: cloudgripper_push
