@@ -9,9 +9,10 @@ encoder read by a head that keeps the map's layout, and for a plain CNN read bot
 Recordings and records are made as `bench/learning.py` makes them (and reused from
 `--workdir`). Every model trains in memory on the decoded split with the same recipe and the
 project's train step: Adam, linear warm-up over 30 steps then cosine decay to `--steps`, the
-project's loss (PE of the batch), batches in the same order; with `--head-start mean` (the default) every model's output layer
-starts at the training split's mean grid with its random kernel scaled by 0.01, so none pays
-for unlearning a random start (`random`: each model's own initialisation).
+project's loss (PE of the batch), batches in the same order; with `--head-start mean` (the
+default) every model's output layer starts at the training split's mean grid with its random
+kernel scaled by 0.01, so none pays for unlearning a random start (`random`: each model's own
+initialisation).
 The models:
 
 - vot: the project's VOT at `--preset` (encoder -> TokenLearner -> temporal stack -> mean

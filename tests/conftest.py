@@ -24,8 +24,8 @@ import pytest
 # The frame size and stride of the mini records.
 MINI_SIZE = 32
 MINI_STRIDE = 8
-# The tiny run every training test starts from: tiny Swin on 32 px frames, 2 epochs of 4 steps, a test PE
-# after each epoch (so a kill can land in an evaluation too).
+# The tiny run every training test starts from: tiny Swin on 32 px frames, 2 epochs of 4
+# steps, a test PE after each epoch (so a kill can land in an evaluation too).
 TINY_RUN = ("--model", "swin", "--preset", "tiny32", "--subset", "ball_single", "--epochs", "2",
             "--batch-size", "4", "--checkpoint-every", "2", "--log-every", "1", "--eval-every",
             "1", "--frame-stride", str(MINI_STRIDE), "--no-progress")

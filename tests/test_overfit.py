@@ -43,10 +43,11 @@ RECIPE = {"lr": 2e-3, "grad_clip": 1.0, "warmup_steps": 20, "schedule": "cosine"
 
 @pytest.fixture(scope="module")
 def memorise_set(mini) -> dict[str, np.ndarray]:
-  # The tiny preset's 64 px, beside the mini records' 32 px.
-  data.build_if_missing("ball_single", image_size=64, data_dir=str(mini.data),
+  # The tiny preset's frames, beside the mini records' 32 px.
+  size = create_model("maxvit", "tiny").image_size
+  data.build_if_missing("ball_single", image_size=size, data_dir=str(mini.data),
                         manual_dir=str(mini.raw), frame_stride=MINI_STRIDE)
-  source = data.open_split("ball_single", "train", image_size=64, data_dir=str(mini.data),
+  source = data.open_split("ball_single", "train", image_size=size, data_dir=str(mini.data),
                            frame_stride=MINI_STRIDE)
   examples = [source[i] for i in range(VIDEOS)]
   return {"video": np.stack([np.asarray(e["video"])[FRAMES] for e in examples]),

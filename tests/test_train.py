@@ -287,10 +287,10 @@ _EIGHT_VS_ONE = textwrap.dedent("""
       state = jax.device_put(init, parallel.replicated(mesh))
       step = train.jit_train_step(train.make_train_step(model, optimizer), state, mesh)
       new, metrics = step(state, parallel.to_global(batch, mesh))
-      out[n] = (new, {k: float(v) for k, v in metrics.items()}, init)
+      out[n] = (new, {k: float(v) for k, v in metrics.items()})
     sgd8, sgd1 = out[8], out[1]
-    grad8 = jax.tree.map(lambda a, b: b - a, leaves(sgd8[0].params), leaves(sgd8[2].params))
-    grad1 = jax.tree.map(lambda a, b: b - a, leaves(sgd1[0].params), leaves(sgd1[2].params))
+    grad8 = jax.tree.map(lambda a, b: b - a, leaves(sgd8[0].params), leaves(init.params))
+    grad1 = jax.tree.map(lambda a, b: b - a, leaves(sgd1[0].params), leaves(init.params))
     # A checkpoint written from 8 devices, restored onto 1.
     manager = checkpoint.manager(sys.argv[1], keep=1)
     checkpoint.save(manager, sgd8[0], data.DataState(0, 1))
@@ -303,7 +303,7 @@ _EIGHT_VS_ONE = textwrap.dedent("""
                       "grad_max": max(float(np.abs(g).max()) for g in grad1),
                       # BatchNorm's running statistics (MaxViT; none in Swin).
                       "stats_diff": maxdiff(sgd8[0].model_state, sgd1[0].model_state),
-                      "stats_moved": maxdiff(sgd8[0].model_state, sgd8[2].model_state),
+                      "stats_moved": maxdiff(sgd8[0].model_state, init.model_state),
                       "loss8": sgd8[1]["loss"], "loss1": sgd1[1]["loss"],
                       "restored_equal": same, "data_state": ds.to_json(),
                       "restored_devices": len(jax.tree.leaves(restored)[0].sharding.device_set)}))
