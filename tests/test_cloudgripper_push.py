@@ -7,6 +7,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import threading
 import time
@@ -111,6 +112,15 @@ def test_default_config_features():
   assert features["label"].shape == (12, 16)
   assert set(features) == {"video", "bottom_video", "trajectory", "label", "occlusion_rate",
                            "id", "object", "background", "session", "robot"}
+
+
+def test_a_builder_of_unprepared_data_leaves_no_temporary_directory(tmp_path, monkeypatch):
+  temp = tmp_path / "tmp"
+  temp.mkdir()
+  monkeypatch.setattr(tempfile, "tempdir", str(temp))
+  builder = tfds.builder("cloudgripper_push/ball_single", data_dir=tmp_path / "data")
+  assert builder.info.description.startswith("CloudGripper-Push-1K")
+  assert list(temp.iterdir()) == []
 
 
 def test_card_and_feature_doc_say_whose_occlusion_threshold_each_object_uses():

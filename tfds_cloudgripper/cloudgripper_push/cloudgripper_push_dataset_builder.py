@@ -202,6 +202,15 @@ def pin_folder_map(config: CloudgripperPushConfig) -> CloudgripperPushConfig:
   return dataclasses.replace(config, name=name, folder_map=path)
 
 
+class _LocalDatasetInfo(tfds.core.DatasetInfo):
+  """A DatasetInfo that never looks on TFDS's GCS bucket, where cloudgripper_push is not:
+  tfds's lookup, made for every builder of unprepared data, leaves one empty
+  `tempfile.mkdtemp` directory behind each time."""
+
+  def initialize_from_bucket(self) -> None:
+    pass
+
+
 class Builder(tfds.core.ShardBasedBuilder):
   """CloudGripper-Push-1K: top-camera videos of planar pushing -> trajectory grid."""
 
@@ -250,7 +259,12 @@ class Builder(tfds.core.ShardBasedBuilder):
         "session": tfds.features.Text(doc="session folder, e.g. 20230817_2"),
         "robot": tfds.features.Text(doc="robot folder, e.g. robotCR19"),
     })
-    return self.dataset_info_from_configs(
+    # As dataset_info_from_configs, with the bucket lookup left out.
+    card = self.get_metadata()
+    return _LocalDatasetInfo(
+        builder=self,
+        description=card.description or None,
+        citation=card.citation or None,
         features=features,
         supervised_keys=("video", "label"),
         homepage="https://cloudgripper.org",
