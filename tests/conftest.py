@@ -12,11 +12,13 @@ tests that build data on demand.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -29,6 +31,29 @@ MINI_STRIDE = 8
 TINY_RUN = ("--model", "swin", "--preset", "tiny32", "--subset", "ball_single", "--epochs", "2",
             "--batch-size", "4", "--checkpoint-every", "2", "--log-every", "1", "--eval-every",
             "1", "--frame-stride", str(MINI_STRIDE), "--no-progress")
+
+
+def run_side_by_side(commands: list[tuple[list[str], dict[str, str]]],
+                     timeout: float = 900) -> list[subprocess.CompletedProcess]:
+  """Runs (argv, env) commands at the same time and returns each one's exit code and text
+  output. Each writes to its own file, not a pipe: waiting on one process while another
+  fills its 64 KiB pipe would block that one in write() for good."""
+  with tempfile.TemporaryDirectory() as logs, contextlib.ExitStack() as files:
+    streams = [[files.enter_context((Path(logs) / f"{i}.{kind}").open("w+"))
+                for kind in ("out", "err")] for i in range(len(commands))]
+    procs = [subprocess.Popen(argv, env=env, stdout=out, stderr=err)
+             for (argv, env), (out, err) in zip(commands, streams, strict=True)]
+    try:
+      for proc in procs:
+        proc.wait(timeout=timeout)
+    finally:  # none outlives a failure
+      for proc in procs:
+        if proc.poll() is None:
+          proc.kill()
+    for stream in (s for pair in streams for s in pair):
+      stream.seek(0)
+    return [subprocess.CompletedProcess(argv, proc.returncode, out.read(), err.read())
+            for proc, (argv, _), (out, err) in zip(procs, commands, streams, strict=True)]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,15 +86,11 @@ class Mini:
   def train_results(self, runs: list[tuple[Path, tuple[str, ...], int | None]]) -> list[dict]:
     """The result lines of independent runs (workdir, extra flags, devices), run side by
     side: a tiny run keeps about one of two cores busy."""
-    procs = [subprocess.Popen(self.train_args(w, *extra), env=self._env(devices),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for w, extra, devices in runs]
-    results = []
-    for proc in procs:
-      out, err = proc.communicate(timeout=600)
-      assert proc.returncode == 0, err[-3000:]
-      results.append(json.loads(out.strip().splitlines()[-1]))
-    return results
+    done = run_side_by_side([(self.train_args(w, *extra), self._env(devices))
+                             for w, extra, devices in runs], timeout=600)
+    for proc in done:
+      assert proc.returncode == 0, proc.stderr[-3000:]
+    return [json.loads(proc.stdout.strip().splitlines()[-1]) for proc in done]
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -5,12 +5,12 @@ from __future__ import annotations
 import json
 import os
 import socket
-import subprocess
 import sys
 import textwrap
 
 import jax
 import numpy as np
+from conftest import run_side_by_side
 
 from vot_jax import parallel
 
@@ -70,18 +70,16 @@ def _free_port() -> int:
 def test_two_processes_assemble_one_global_batch():
   """Two processes with two CPU devices each: a batch made of both processes' rows."""
   port = _free_port()
-  procs = []
-  for pid in range(2):
-    env = dict(os.environ, JAX_COORDINATOR_ADDRESS=f"localhost:{port}", JAX_NUM_PROCESSES="2",
-               JAX_PROCESS_ID=str(pid), XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    procs.append(subprocess.Popen([sys.executable, "-c", _SCRIPT], env=env,
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
-  outs = [p.communicate(timeout=180) for p in procs]
-  for p, (_, err) in zip(procs, outs, strict=True):
-    assert p.returncode == 0, err[-2000:]
-  for out, _ in outs:
-    r, uneven = (json.loads(line) for line in out.strip().splitlines()[-2:])
+  commands = [([sys.executable, "-c", _SCRIPT],
+               dict(os.environ, JAX_COORDINATOR_ADDRESS=f"localhost:{port}",
+                    JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(pid),
+                    XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"))
+              for pid in range(2)]
+  outs = run_side_by_side(commands, timeout=180)
+  for p in outs:
+    assert p.returncode == 0, p.stderr[-2000:]
+  for p in outs:
+    r, uneven = (json.loads(line) for line in p.stdout.strip().splitlines()[-2:])
     assert "does not split over 4 devices" in uneven["uneven"]
     assert r["devices"] == 4 and r["shape"] == [8, 1] and r["local"] == 4
     assert r["rows"] == [0, 1, 2, 3, 10, 11, 12, 13]

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import run_side_by_side
 
 from vot_jax import spec as spec_lib
 from vot_jax import sweep
@@ -92,13 +93,13 @@ def _write_spec(directory: Path, **changes) -> Path:
   return path
 
 
-def _sweep(shared, spec_path: Path, workdir: Path, *extra: str, wait: bool = True):
-  args = [sys.executable, "-m", "vot_jax.sweep", str(spec_path), "--workdir", str(workdir), *extra]
-  if not wait:
-    return subprocess.Popen(
-      args, env=shared["env"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-  return subprocess.run(args, env=shared["env"], capture_output=True, text=True, timeout=900)
+def _sweep_args(spec_path: Path, workdir: Path, *extra: str) -> list[str]:
+  return [sys.executable, "-m", "vot_jax.sweep", str(spec_path), "--workdir", str(workdir), *extra]
+
+
+def _sweep(shared, spec_path: Path, workdir: Path, *extra: str) -> subprocess.CompletedProcess:
+  return subprocess.run(_sweep_args(spec_path, workdir, *extra), env=shared["env"],
+                        capture_output=True, text=True, timeout=900)
 
 
 def _records(workdir: Path) -> list[dict]:
@@ -146,11 +147,14 @@ def test_sweep_end_to_end_then_moved_and_rerun_skips_everything(shared):
 def test_kill_9_mid_sweep_loses_nothing_finished(shared):
   spec_path = _write_spec(shared["base"] / "kill")
   workdir = shared["base"] / "kill" / "run"
-  proc = _sweep(shared, spec_path, workdir, wait=False)
+  log = shared["base"] / "kill" / "sweep.log"
+  with log.open("w") as out:  # a file: a pipe nobody reads would block the sweep when full
+    proc = subprocess.Popen(_sweep_args(spec_path, workdir), env=shared["env"], stdout=out,
+                            stderr=subprocess.STDOUT)
   deadline = time.time() + 600
   while time.time() < deadline and not list((workdir / "evals").rglob("*.json")):
     time.sleep(0.2)
-  assert proc.poll() is None, proc.stdout.read()[-3000:]
+  assert proc.poll() is None, log.read_text()[-3000:]
   os.kill(proc.pid, signal.SIGKILL)
   proc.wait()
   finished = _eval_files(workdir)
@@ -249,9 +253,8 @@ def test_bad_spec_exits_2_naming_the_key(tmp_path, capsys):
 def test_two_processes_share_a_sweep_without_running_a_cell_twice(shared):
   spec_path = _write_spec(shared["base"] / "pair")
   workdir = shared["base"] / "pair" / "run"
-  procs = [_sweep(shared, spec_path, workdir, wait=False) for _ in range(2)]
-  outputs = [p.communicate(timeout=900)[0] for p in procs]
-  assert [p.returncode for p in procs] == [0, 0], [o[-2000:] for o in outputs]
+  both = run_side_by_side([(_sweep_args(spec_path, workdir), shared["env"])] * 2)
+  assert [p.returncode for p in both] == [0, 0], [p.stderr[-2000:] for p in both]
   timings = list((workdir / "cells").rglob("sweep_timing.json"))
   assert len(timings) == 3
   for path in timings:
