@@ -1,14 +1,18 @@
 # A medium simulated benchmark (issue 10): Tables I and II and Fig. 5 for VOT-MaxViT and
 # VOT-MaxViT-2 (finding iv compares them), the tiny models on 32 px frames (tiny32), 480
-# training and 64 test recordings per subset, 480 steps per model: sized for 2 hours on 2
-# cores (measured: 1 h 30 min on a 2-core AMD EPYC, about 13 minutes of it simulation when
-# alone, 1.7 min a scratch model). A second sweep process on the same 2 cores does not help:
-# one tiny step already keeps them busy.
+# training and 64 test recordings per subset, 1920 steps of 2 videos per model (8 epochs).
+# Measured on a 2-core AMD EPYC in its slow hours: the 52 training cells 2 h 1 min, after a
+# simulation of 13 min (alone) to 24 min. The batch-8 spec it replaced costs the same per video
+# side by side and took 1 h 30 min in all in a fast hour: 2 hours holds in the fast hours only
+# (bench/RESULTS.md). A second sweep process on the same 2 cores does not help: one tiny step
+# already keeps them busy.
 #   python -m vot_jax.sweep sweeps/sim_benchmark.yaml
 # The recipe is bench/learning.py's and bench/learning_controls.py's (bench/RESULTS.md, "Does
 # VOT learn at small scale?"): 32 px frames learn as fast per step as 64 px at a third of the
-# cost, and VOT learns from its random head (a mean start stalls it). Its run here: every
-# self cell below its train-mean constant, median 0.94 (docs/sim_benchmark/report.md).
+# cost, VOT learns from its random head (a mean start stalls it), and at a fixed number of
+# videos batch 2 beats batch 8; with the training split resident (cache: device) a step of 2
+# costs per video what a step of 8 does. Its run here: every self cell below its train-mean
+# constant, median 0.87 (docs/sim_benchmark/report.md).
 name: sim_benchmark
 data:
   builder: cloudgripper_push
@@ -27,14 +31,15 @@ models:
     maxvit: {lr: 2.0e-3}
     maxvit2: {lr: 2.0e-3}
 training:
-  epochs: 8  # 60 steps of 8 videos each
-  batch_size: 8
+  epochs: 8  # 240 steps of 2 videos each
+  batch_size: 2
+  cache: device  # 10 MB of training split: streaming would cost batch 2 a fifth of its speed
   schedule: cosine
   warmup_steps: 30
   precision: float32
   seed: 0
-  checkpoint_every: 120
-  eval_every: 2  # the learning curves: a test PE every 120 steps
+  checkpoint_every: 480
+  eval_every: 2  # the learning curves: a test PE every 480 steps
   frame_stride: 8
 experiments:
   train:
