@@ -2,17 +2,16 @@
 # VOT-MaxViT-2 (finding iv compares them), the tiny models on 32 px frames (tiny32), 480
 # training and 64 test recordings per subset, 1920 steps of 2 videos per model (8 epochs).
 # Measured on a 2-core AMD EPYC in its slow hours: the 52 training cells 2 h 1 min, after a
-# simulation of 13 min (alone) to 24 min. The batch-8 spec it replaced costs the same per video
-# side by side and took 1 h 30 min in all in a fast hour: 2 hours holds in the fast hours only
-# (bench/RESULTS.md). A second sweep process on the same 2 cores does not help: one tiny step
-# already keeps them busy.
+# simulation of 13 min (alone) to 24 min. The batch-8 spec it replaced costs 1/1.15 of it per
+# video side by side and took 1 h 30 min in all in a fast hour: 2 hours holds in the fast
+# hours only (bench/RESULTS.md). A second sweep process on the same 2 cores does not help:
+# one tiny step already keeps them busy.
 #   python -m vot_jax.sweep sweeps/sim_benchmark.yaml
 # The recipe is bench/learning.py's and bench/learning_controls.py's (bench/RESULTS.md, "Does
 # VOT learn at small scale?"): 32 px frames learn as fast per step as 64 px at a third of the
 # cost, VOT learns from its random head (a mean start stalls it), and at a fixed number of
-# videos batch 2 beats batch 8; with the training split resident (cache: device) a step of 2
-# costs per video what a step of 8 does. Its run here: every self cell below its train-mean
-# constant, median 0.87 (docs/sim_benchmark/report.md).
+# videos batch 2 beats batch 8 (4 times the updates for 1.15 times the time). Its run here:
+# every self cell below its train-mean constant, median 0.87 (docs/sim_benchmark/report.md).
 name: sim_benchmark
 data:
   builder: cloudgripper_push
@@ -33,7 +32,7 @@ models:
 training:
   epochs: 8  # 240 steps of 2 videos each
   batch_size: 2
-  cache: device  # 10 MB of training split: streaming would cost batch 2 a fifth of its speed
+  cache: device  # the 10 MB training split decoded once, not every epoch
   schedule: cosine
   warmup_steps: 30
   precision: float32
