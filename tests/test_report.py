@@ -94,6 +94,17 @@ def test_finetune_curves_include_the_pretrained_start():
   assert curves == {"maxvit": {"ball_quintuple": [(0, 900.0), (4, 800.0), (8, 700.0)]}}
 
 
+def test_fig5_shows_each_point_with_its_own_skill():
+  # The Quintuple model trained from scratch is evaluated on the same subset as the
+  # pre-trained Single model (size 0): its skill must not stand beside the Single model's PE.
+  records = [dict(_record("maxvit", "ball_single", "ball_quintuple", 2554.0), skill=-0.01),
+             dict(_record("maxvit", "ball_quintuple", "ball_quintuple", 2100.0), skill=0.16),
+             dict(_record("maxvit", "ball_quintuple", "ball_quintuple", 2385.0, "finetune", 32,
+                          "ball_single"), skill=0.09)]
+  row = report.fig5_markdown(records).splitlines()[4]
+  assert row == "| VOT-MaxViT | ball_quintuple | 0: 2554 (-0.01), 32: 2385 (0.09) |"
+
+
 def test_plots_are_written(tmp_path):
   records = _table1_records() + [
       _record("maxvit", "ball_quintuple", "ball_quintuple", 700.0, "finetune", 8, "ball_single")]

@@ -198,34 +198,37 @@ def table2_markdown(records: Sequence[Mapping], group: str, variants: Sequence[s
           f"for comparison**\n\n{_table2_markdown(paper_rows)}\n")
 
 
-def finetune_curves(records: Sequence[Mapping]) -> dict[str, dict[str, list[tuple[int, float]]]]:
-  """variant -> fine-tune subset -> [(set size, PE)] sorted by size; the
-  pre-trained model on the same subset (size 0) where it was evaluated."""
-  curves: dict[str, dict[str, dict[int, float]]] = {}
+def _finetune_records(records: Sequence[Mapping]) -> dict[str, dict[str, dict[int, Mapping]]]:
+  """variant -> fine-tune subset -> {set size: its evaluation on that subset}; size 0 is the
+  pre-trained model's evaluation there, where it was made."""
+  points: dict[str, dict[str, dict[int, Mapping]]] = {}
   tuned = [r for r in records if r.get("finetune_size") is not None]
   for r in tuned:
     if r["test"] == r["train_subset"]:
-      curves.setdefault(r["variant"], {}).setdefault(r["test"], {})[r["finetune_size"]] = r["pe"]
+      points.setdefault(r["variant"], {}).setdefault(r["test"], {})[r["finetune_size"]] = r
   sources = {(r["variant"], r["source_subset"], r["train_subset"]) for r in tuned}
   for r in records:
     key = (r["variant"], r["train_subset"], r["test"])
     if r.get("finetune_size") is None and key in sources:
       # setdefault: the fine-tuned cells themselves may be unevaluated on it (yet).
-      curves.setdefault(r["variant"], {}).setdefault(r["test"], {})[0] = r["pe"]
-  return {v: {s: sorted(points.items()) for s, points in subsets.items()}
-          for v, subsets in curves.items()}
+      points.setdefault(r["variant"], {}).setdefault(r["test"], {})[0] = r
+  return points
+
+
+def finetune_curves(records: Sequence[Mapping]) -> dict[str, dict[str, list[tuple[int, float]]]]:
+  """variant -> fine-tune subset -> [(set size, PE)] sorted by size; the
+  pre-trained model on the same subset (size 0) where it was evaluated."""
+  return {v: {s: sorted((n, r["pe"]) for n, r in points.items()) for s, points in subsets.items()}
+          for v, subsets in _finetune_records(records).items()}
 
 
 def fig5_markdown(records: Sequence[Mapping]) -> str:
-  curves = finetune_curves(records)
-  skill = {(r["variant"], r["test"], r.get("finetune_size") or 0): r.get("skill")
-           for r in records if r["test"] == r["train_subset"] or r.get("finetune_size") is None}
   rows = []
-  for variant, subsets in curves.items():
+  for variant, subsets in _finetune_records(records).items():
     for subset, points in subsets.items():
       rows.append([VARIANT_TITLES.get(variant, variant), subset,
-                   ", ".join(f"{n}: {pe:.0f} ({_fmt_skill(skill.get((variant, subset, n)))})"
-                             for n, pe in points)])
+                   ", ".join(f"{n}: {r['pe']:.0f} ({_fmt_skill(r.get('skill'))})"
+                             for n, r in sorted(points.items()))])
   table = _markdown_table(["variant", "fine-tuned on",
                            "set size: PE (skill); 0 = pre-trained only"], rows)
   return f"### Fig. 5: PE vs fine-tuning set size\n\n{table}\n\n![Fig. 5](plots/fig5_finetune.png)\n"
