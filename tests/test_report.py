@@ -105,6 +105,17 @@ def test_fig5_shows_each_point_with_its_own_skill():
   assert row == "| VOT-MaxViT | ball_quintuple | 0: 2554 (-0.01), 32: 2385 (0.09) |"
 
 
+def test_finetune_hurts_compares_the_smallest_set_with_the_pretrained_model():
+  records = [dict(_record("maxvit", "ball_single", "ball_quintuple", 900.0), skill=0.1),
+             dict(_record("maxvit", "ball_quintuple", "ball_quintuple", 500.0), skill=0.5),
+             dict(_record("maxvit", "ball_quintuple", "ball_quintuple", 950.0, "finetune", 4,
+                          "ball_single"), skill=-0.05),
+             dict(_record("maxvit", "ball_quintuple", "ball_quintuple", 700.0, "finetune", 8,
+                          "ball_single"), skill=0.2)]
+  # (higher, compared, rising, long, skills): the scratch Quintuple model plays no part.
+  assert report.finetune_hurts(records) == (1, 1, 0, 1, [0.1, -0.05])
+
+
 def test_plots_are_written(tmp_path):
   records = _table1_records() + [
       _record("maxvit", "ball_quintuple", "ball_quintuple", 700.0, "finetune", 8, "ball_single")]

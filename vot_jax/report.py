@@ -521,28 +521,20 @@ def finetune_hurts(records: Sequence[Mapping]) -> tuple[int, int, int, int, list
   than the pre-trained model before fine-tuning: (higher, compared, curves where PE rises
   somewhere with the set size, curves with two or more sizes, the skills of the
   evaluations compared)."""
-  tuned_skill = {(r["variant"], r["train_subset"], r["finetune_size"]): r.get("skill")
-                 for r in records
-                 if r.get("finetune_size") is not None and r["test"] == r["train_subset"]}
-  sources = {(r["variant"], r["source_subset"], r["train_subset"]) for r in records
-             if r.get("finetune_size") is not None}
-  zero_skill = {(r["variant"], r["test"]): r.get("skill") for r in records
-                if r.get("finetune_size") is None
-                and (r["variant"], r["train_subset"], r["test"]) in sources}
   higher = compared = rising = long = 0
   skills: list[float | None] = []
-  for variant, subsets in finetune_curves(records).items():
-    for subset, points in subsets.items():
-      tuned = [(n, pe) for n, pe in points if n > 0]
-      start = dict(points).get(0)
-      if start is not None and tuned:
+  for subsets in _finetune_records(records).values():
+    for points in subsets.values():
+      sizes = sorted(n for n in points if n > 0)
+      start = points.get(0)
+      if start is not None and sizes:
         compared += 1
-        higher += tuned[0][1] > start
-        skills += [zero_skill.get((variant, subset)),
-                   tuned_skill.get((variant, subset, tuned[0][0]))]
-      if len(tuned) >= 2:
+        first = points[sizes[0]]
+        higher += first["pe"] > start["pe"]
+        skills += [start.get("skill"), first.get("skill")]
+      if len(sizes) >= 2:
         long += 1
-        rising += any(b > a for (_, a), (_, b) in itertools.pairwise(tuned))
+        rising += any(points[b]["pe"] > points[a]["pe"] for a, b in itertools.pairwise(sizes))
   return higher, compared, rising, long, skills
 
 
