@@ -6,11 +6,33 @@ import os
 import platform
 import subprocess
 
+_ALLOCATORS = ("tcmalloc", "jemalloc", "mimalloc")
+
+
+def preloaded_allocator(maps: str | None = None) -> str | None:
+  """The file name of the malloc replacement mapped into this process (by LD_PRELOAD), or
+  None for glibc's own. `maps` is /proc/self/maps' text (read when not given)."""
+  if maps is None:
+    try:
+      with open("/proc/self/maps") as f:
+        maps = f.read()
+    except OSError:
+      return None
+  for line in maps.splitlines():
+    name = os.path.basename(line.rsplit(" ", 1)[-1])
+    if any(name.startswith(f"lib{a}") for a in _ALLOCATORS):
+      return name
+  return None
+
 
 def malloc_description() -> str:
-  """glibc's malloc settings from the environment: on the CPU they change a training step's
-  time and peak memory (bench/RESULTS.md, "Host memory, continued")."""
+  """The allocator and glibc's malloc settings from the environment: on the CPU they change
+  a training step's time and peak memory (bench/RESULTS.md, "Host memory, continued" and
+  "tcmalloc")."""
+  allocator = preloaded_allocator()
   tunables = os.environ.get("GLIBC_TUNABLES")
+  if allocator:
+    return f"{allocator} preloaded"
   return f"GLIBC_TUNABLES={tunables}" if tunables else "glibc malloc defaults"
 
 

@@ -1,5 +1,6 @@
 """Benchmarks keep working: bench/gpu.sh's --dry-run runs every stage on CPU where no GPU is
-lent, and bench/learning_controls.py prints its comparison table."""
+lent, bench/learning_controls.py prints its comparison table, and every machine line names
+the allocator its timing ran with."""
 
 from __future__ import annotations
 
@@ -11,6 +12,26 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+import machine  # noqa: E402  (bench/ is scripts, not a package)
+
+_LIBC = "7f3a1c000000-7f3a1c028000 r--p 00000000 fe:01 1310 /usr/lib/x86_64-linux-gnu/libc.so.6\n"
+_TCMALLOC = ("7f3a1d000000-7f3a1d020000 r-xp 00000000 fe:01 2071 "
+             "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4.5.10\n")
+
+
+def test_machine_line_names_a_preloaded_allocator(monkeypatch):
+  # A timing under tcmalloc is up to 2x faster at the paper preset (bench/RESULTS.md), so a
+  # machine line that said "glibc malloc defaults" beside it would misstate the baseline.
+  assert machine.preloaded_allocator(_LIBC + _TCMALLOC) == "libtcmalloc_minimal.so.4.5.10"
+  assert machine.preloaded_allocator(_LIBC + "7f3a1e000000-7f3a1e001000 rw-p 00000000 00:00 0 "
+                                     "[heap]\n") is None
+  monkeypatch.setattr(machine, "preloaded_allocator", lambda: "libjemalloc.so.2")
+  assert machine.malloc_description() == "libjemalloc.so.2 preloaded"
+  monkeypatch.setattr(machine, "preloaded_allocator", lambda: None)
+  monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1")
+  assert machine.malloc_description() == "GLIBC_TUNABLES=glibc.malloc.hugetlb=1"
 
 
 @pytest.mark.slow  # about 100 s on 2 busy cores: five stages, three compiles of the tiny step
