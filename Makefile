@@ -15,8 +15,16 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[tf,dev]'
 	touch $(STAMP)
 
+# tcmalloc where the system has it (Debian/Ubuntu: apt install libtcmalloc-minimal4). XLA:CPU
+# maps each step's temporaries afresh and glibc faults them in again every step; tcmalloc
+# keeps them: the tiny step 1.7x faster, `make demo` 1.27x, the same parameters to the bit
+# (bench/RESULTS.md, "The allocator on both sides"). `make TCMALLOC= ...` runs without it.
+TCMALLOC ?= $(firstword $(wildcard /usr/lib/*-linux-gnu/libtcmalloc_minimal.so.4 \
+                                   /usr/lib64/libtcmalloc_minimal.so.4))
+PRELOAD := $(if $(TCMALLOC),LD_PRELOAD=$(TCMALLOC))
+
 demo: $(STAMP)
-	$(BIN)/python -m vot_jax.demo
+	$(PRELOAD) $(BIN)/python -m vot_jax.demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -25,10 +33,10 @@ lint: $(STAMP)
 TEST_WORKERS ?= 2
 
 test: lint
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal
+	$(PRELOAD) $(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal
 
 test-slow: lint
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal -m ''
+	$(PRELOAD) $(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal -m ''
 
 # Every benchmark at its defaults; each prints what it measured (see bench/RESULTS.md).
 bench: $(STAMP)
