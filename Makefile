@@ -18,7 +18,8 @@ $(STAMP): pyproject.toml | $(BIN)/python
 # tcmalloc where the system has it (Debian/Ubuntu: apt install libtcmalloc-minimal4). XLA:CPU
 # maps each step's temporaries afresh and glibc faults them in again every step; tcmalloc
 # keeps them: the tiny step 1.7x faster, `make demo` 1.27x, the same parameters to the bit
-# (bench/RESULTS.md, "The allocator on both sides"). `make TCMALLOC= ...` runs without it.
+# (bench/RESULTS.md, "The allocator on both sides"). `make TCMALLOC= demo` runs without it.
+# The test suite is not preloaded: its time did not change (its runs are mostly compiles).
 TCMALLOC ?= $(firstword $(wildcard /usr/lib/*-linux-gnu/libtcmalloc_minimal.so.4 \
                                    /usr/lib64/libtcmalloc_minimal.so.4))
 PRELOAD := $(if $(TCMALLOC),LD_PRELOAD=$(TCMALLOC))
@@ -33,10 +34,10 @@ lint: $(STAMP)
 TEST_WORKERS ?= 2
 
 test: lint
-	$(PRELOAD) $(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal
 
 test-slow: lint
-	$(PRELOAD) $(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal -m ''
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal -m ''
 
 # Every benchmark at its defaults; each prints what it measured (see bench/RESULTS.md).
 bench: $(STAMP)
