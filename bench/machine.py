@@ -26,13 +26,13 @@ def preloaded_allocator(maps: str | None = None) -> str | None:
 
 
 def malloc_description() -> str:
-  """The allocator and glibc's malloc settings from the environment: on the CPU they change
+  """The allocator, or glibc's malloc settings from the environment: on the CPU they change
   a training step's time and peak memory (bench/RESULTS.md, "Host memory, continued" and
-  "tcmalloc")."""
+  "The allocator on both sides")."""
   allocator = preloaded_allocator()
-  tunables = os.environ.get("GLIBC_TUNABLES")
   if allocator:
-    return f"{allocator} preloaded"
+    return f"{allocator} preloaded"  # glibc's malloc tunables then do not apply
+  tunables = os.environ.get("GLIBC_TUNABLES")
   return f"GLIBC_TUNABLES={tunables}" if tunables else "glibc malloc defaults"
 
 
