@@ -95,3 +95,28 @@ def test_posemb_sincos_1d():
   np.testing.assert_allclose(emb[:, 7], np.cos(n / 1e4), rtol=1e-6)
   with pytest.raises(ValueError, match="even dim"):
     layers.posemb_sincos_1d(5, 7)
+
+
+def test_gradient_fence_is_the_identity_in_value_and_gradient():
+  x = jax.random.normal(jax.random.key(0), (3, 5, 5, 4))
+
+  def loss(x, fenced):
+    y = jnp.sin(x) * 2
+    y = layers.gradient_fence(y) if fenced else y
+    return jnp.sum(y[:, ::2] ** 2)
+
+  value = jax.jit(loss, static_argnums=1)
+  np.testing.assert_array_equal(value(x, True), value(x, False))
+  grad = jax.jit(jax.grad(loss), static_argnums=1)
+  np.testing.assert_array_equal(grad(x, True), grad(x, False))
+  # Also where the cotangent is not finite: the fence must not change it either.
+  bad = x.at[0, 0, 0, 0].set(jnp.nan)
+  np.testing.assert_array_equal(grad(bad, True), grad(bad, False))
+
+
+def test_gradient_fence_survives_xla_cpu_compilation():
+  # The fence works only while XLA keeps its conditional; one that folds it brings back the
+  # fused recomputation the fence exists to stop (bench/RESULTS.md).
+  x = jnp.ones((2, 8, 8, 4))
+  grad = jax.jit(jax.grad(lambda x: jnp.sum(layers.gradient_fence(jnp.sin(x)) ** 2)))
+  assert "conditional(" in grad.lower(x).compile().as_text()

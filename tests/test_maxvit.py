@@ -1,4 +1,4 @@
-"""MaxViT encoder: depthwise conv, MBConv batch norm, block/grid attention locality."""
+"""MaxViT encoder: convolutions, MBConv batch norm, block/grid attention locality."""
 
 import flax.linen as nn
 import jax
@@ -8,6 +8,7 @@ import pytest
 
 from vot_jax.models.layers import block_partition, grid_merge
 from vot_jax.models.maxvit import (
+  Conv,
   MaxViT,
   MaxViTAttention,
   MaxViTConfig,
@@ -47,6 +48,29 @@ def test_depthwise_conv_matches_grouped_convolution(stride, size):
   )
   got = jax.jit(depthwise_conv, static_argnums=2)(x, k, stride)
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_conv_matches_convolution_in_value_and_gradient(stride):
+  x = jax.random.normal(jax.random.key(0), (2, 9, 9, 5))
+  conv = Conv(6, 3, stride)
+  variables = conv.init(jax.random.key(1), x)
+
+  def want(variables, x):
+    p = variables["params"]
+    y = jax.lax.conv_general_dilated(x, p["kernel"], (stride, stride), ((1, 1), (1, 1)),
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return y + p["bias"]
+
+  def loss(fn, variables, x):
+    return jnp.sum(jnp.sin(fn(variables, x)))
+
+  np.testing.assert_allclose(jax.jit(conv.apply)(variables, x), want(variables, x),
+                             rtol=1e-5, atol=1e-5)
+  got = jax.jit(jax.grad(lambda v, x: loss(conv.apply, v, x), argnums=(0, 1)))(variables, x)
+  ref = jax.grad(lambda v, x: loss(want, v, x), argnums=(0, 1))(variables, x)
+  for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
+    np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-4)
 
 
 def test_block_attention_stays_in_its_window():

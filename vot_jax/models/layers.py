@@ -183,6 +183,45 @@ def posemb_sincos_1d(length: int, dim: int, temperature: float = 10000.0) -> jax
   return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=1)
 
 
+def _in_own_buffer(x: jax.Array) -> jax.Array:
+  """`x`, computed once into a buffer of its own before anything reads it.
+
+  XLA:CPU drops optimization_barrier before fusion, but it does not fuse across a conditional
+  whose predicate (here: is one element finite) is known only at run time. Both branches
+  give `x`; they differ in form (`v * 1`), because XLA removes a conditional whose branches
+  are the same computation. Only on CPU: elsewhere a conditional costs a device-to-host sync,
+  and fusion there is not the problem.
+  """
+
+  def fenced(x: jax.Array) -> jax.Array:
+    return jax.lax.cond(jnp.isfinite(x.ravel()[0]), lambda v: v, lambda v: v * 1, x)
+
+  return jax.lax.platform_dependent(x, cpu=fenced, default=lambda v: v)
+
+
+@jax.custom_vjp
+def gradient_fence(x: jax.Array) -> jax.Array:
+  """The identity, whose cotangent is computed once into its own buffer (on CPU).
+
+  Without it XLA:CPU fuses the whole gradient chain that produces a cotangent into each of
+  its consumers, recomputing it per use: each of the stride-2 depthwise convolution's nine taps
+  recomputed the BatchNorm, GELU and depthwise forward that lead to it, one fused loop of ~150
+  operations per element (bench/RESULTS.md, "MBConv's gradient fused nine times").
+  """
+  return x
+
+
+def _gradient_fence_fwd(x: jax.Array) -> tuple[jax.Array, None]:
+  return x, None
+
+
+def _gradient_fence_bwd(_: None, g: jax.Array) -> tuple[jax.Array]:
+  return (_in_own_buffer(g),)
+
+
+gradient_fence.defvjp(_gradient_fence_fwd, _gradient_fence_bwd)
+
+
 def rematerialised(block: nn.Module, x: jax.Array, *static: Any) -> jax.Array:
   """`block(x, *static)`, its activations recomputed in the backward pass instead of stored.
 

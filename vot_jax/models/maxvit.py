@@ -26,6 +26,7 @@ from vot_jax.models.layers import (
   block_partition,
   dense,
   gelu,
+  gradient_fence,
   grid_merge,
   grid_partition,
   layer_norm,
@@ -88,29 +89,41 @@ class MaxViTConfig:
         )
 
 
-def conv(
-  features: int,
-  fan_in: int,
-  kernel: int,
-  *,
-  stride: int = 1,
-  dtype: Dtype,
-  param_dtype: Dtype,
-  name: str,
-) -> nn.Conv:
-  """torch.nn.Conv2d(padding=kernel//2) equivalent with PyTorch's default initialisation."""
-  pad = kernel // 2
-  return nn.Conv(
-    features,
-    (kernel, kernel),
-    strides=(stride, stride),
-    padding=((pad, pad), (pad, pad)),
-    kernel_init=torch_kernel_init,
-    bias_init=torch_bias_init(fan_in),
-    dtype=dtype,
-    param_dtype=param_dtype,
-    name=name,
-  )
+def windows(x: jax.Array, k: int, stride: int) -> list[jax.Array]:
+  """The k*k shifted, strided views of 'same'-padded (N, H, W, C) that a k x k convolution
+  reads, tap (i, j) at index i*k + j, each (N, Ho, Wo, C)."""
+  h, w = x.shape[1:3]
+  pad = k // 2
+  ho, wo = (h + 2 * pad - k) // stride + 1, (w + 2 * pad - k) // stride + 1
+  xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+  return [xp[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride]
+          for i in range(k) for j in range(k)]
+
+
+class Conv(nn.Module):
+  """torch.nn.Conv2d(C, features, k, stride, padding=k//2) with PyTorch's default init and
+  nn.Conv's variables ((k, k, C, features) kernel, bias).
+
+  Computed as the k*k windows side by side times the kernel: one matmul, whose gradient XLA:CPU
+  runs 2-4x faster than its convolution's (bench/RESULTS.md, "MBConv's gradient fused nine
+  times"). The fence keeps the input's gradient, a sum over the k*k windows, in one pass.
+  """
+
+  features: int
+  kernel_size: int = 3
+  stride: int = 1
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    k, c = self.kernel_size, x.shape[-1]
+    kernel = self.param("kernel", torch_kernel_init, (k, k, c, self.features), self.param_dtype)
+    bias = self.param("bias", torch_bias_init(k * k * c), (self.features,), self.param_dtype)
+    x = gradient_fence(x.astype(self.dtype))
+    patches = jnp.concatenate(windows(x, k, self.stride), axis=-1)
+    return patches @ kernel.reshape(k * k * c, self.features).astype(self.dtype) + bias.astype(
+      self.dtype)
 
 
 def depthwise_conv(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
@@ -120,15 +133,9 @@ def depthwise_conv(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
   slower here, and its gradient far more (26 s vs 1.3 s at the paper's stage-1 size).
   """
   k = kernel.shape[0]
-  n, h, w, c = x.shape
-  pad = k // 2
-  ho, wo = (h + 2 * pad - k) // stride + 1, (w + 2 * pad - k) // stride + 1
-  xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
-  out = jnp.zeros((n, ho, wo, c), x.dtype)
-  for i in range(k):
-    for j in range(k):
-      window = xp[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride]
-      out = out + window * kernel[i, j, 0]
+  out = 0
+  for tap, window in enumerate(windows(x, k, stride)):
+    out = out + window * kernel[tap // k, tap % k, 0]
   return out
 
 
@@ -227,10 +234,12 @@ class MBConv(nn.Module):
     hidden = self.expansion * self.features
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
     # 1x1 convolutions as Dense layers: the same map, and a faster gradient on CPU.
-    y = dense(hidden, dim_in, name="expand", **kw)(x)
+    # The two fences keep XLA:CPU from recomputing the BatchNorm and GELU gradients once per
+    # use, in the 1x1 convolution's two products and in each of the depthwise's nine taps.
+    y = gradient_fence(dense(hidden, dim_in, name="expand", **kw)(x))
     y = gelu(BatchNorm(not train, name="expand_bn", **kw)(y))
     stride = 2 if self.downsample else 1
-    y = DepthwiseConv(3, stride, name="depthwise", **kw)(y)
+    y = gradient_fence(DepthwiseConv(3, stride, name="depthwise", **kw)(y))
     y = gelu(BatchNorm(not train, name="depthwise_bn", **kw)(y))
     y = SqueezeExcitation(int(hidden * self.shrinkage), name="se", **kw)(y)
     y = dense(self.features, hidden, name="project", **kw)(y)
@@ -360,8 +369,8 @@ class MaxViT(nn.Module):
     c = self.config
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
     # The reference stem has no activation between its two convolutions.
-    x = conv(c.stem_dim, 9 * x.shape[-1], 3, stride=2, name="stem_0", **kw)(x)
-    x = conv(c.stem_dim, 9 * c.stem_dim, 3, name="stem_1", **kw)(x)
+    x = Conv(c.stem_dim, 3, stride=2, name="stem_0", **kw)(x)
+    x = Conv(c.stem_dim, 3, name="stem_1", **kw)(x)
     for stage, (dim, depth) in enumerate(zip(c.dims, c.depths, strict=True)):
       for i in range(depth):
         block = MaxViTBlock(dim, i == 0, c, name=f"stage{stage}_block{i}", **kw)
