@@ -269,7 +269,9 @@ class WindowAttention(nn.Module):
     heads = dim // self.dim_head
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
     x = layer_norm(use_bias=False, name="norm", **kw)(x)
-    qkv = dense(3 * dim, dim, use_bias=False, name="qkv", **kw)(x)
+    # The fence: q, k and v's gradients are added into one before the projection's two
+    # products; unfenced, XLA:CPU fused that sum into a slow transposing copy.
+    qkv = gradient_fence(dense(3 * dim, dim, use_bias=False, name="qkv", **kw)(x))
     qkv = qkv.reshape(b * nh * nw, wh * ww, 3, heads, self.dim_head)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
     table = self.param(

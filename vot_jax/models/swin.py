@@ -21,6 +21,7 @@ from vot_jax.models.layers import (
   block_merge,
   block_partition,
   dense,
+  gradient_fence,
   layer_norm,
   relative_position_index,
   rematerialised,
@@ -107,7 +108,9 @@ class SwinWindowAttention(nn.Module):
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
     if self.shifted:
       x = jnp.roll(x, (-shift, -shift), axis=(1, 2))
-    qkv = dense(3 * inner, dim, use_bias=False, name="qkv", **kw)(x)
+    # The fence: q, k and v's gradients are added into one before the projection's two
+    # products; unfenced, XLA:CPU fused that sum into a slow transposing copy.
+    qkv = gradient_fence(dense(3 * inner, dim, use_bias=False, name="qkv", **kw)(x))
     windows = block_partition(qkv, win)
     n_windows = windows.shape[1] * windows.shape[2]
     qkv = windows.reshape(b * n_windows, win * win, 3, self.heads, self.head_dim)
