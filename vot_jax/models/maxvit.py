@@ -104,9 +104,10 @@ class Conv(nn.Module):
   """torch.nn.Conv2d(C, features, k, stride, padding=k//2) with PyTorch's default init and
   nn.Conv's variables ((k, k, C, features) kernel, bias).
 
-  Computed as the k*k windows side by side times the kernel: one matmul, whose gradient XLA:CPU
-  runs 2-4x faster than its convolution's (bench/RESULTS.md, "MBConv's gradient fused nine
-  times"). The fence keeps the input's gradient, a sum over the k*k windows, in one pass.
+  Computed as the k*k windows side by side times the kernel: one matmul. The fence keeps the
+  input's gradient, a sum over the k*k windows, in one pass. Together they train the paper
+  stem 2-4x faster than XLA:CPU's convolution (bench/RESULTS.md, "MBConv's gradient fused
+  nine times").
   """
 
   features: int
