@@ -73,6 +73,15 @@ def test_conv_matches_convolution_in_value_and_gradient(stride):
     np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-4)
 
 
+def test_conv_is_a_convolution_off_cpu():
+  # The im2col matmul is for XLA:CPU; on a GPU it would hold k*k copies of the input.
+  x = jnp.ones((1, 8, 8, 3))
+  conv = Conv(4, 3)
+  variables = conv.init(jax.random.key(0), x)
+  lowered = jax.jit(conv.apply).trace(variables, x).lower(lowering_platforms=("cuda",))
+  assert "stablehlo.convolution" in lowered.as_text()
+
+
 def test_block_attention_stays_in_its_window():
   h, w, win = 8, 12, 4
   deps = dependencies(PartitionAttention("block", win, dim_head=4), (1, h, w, 8))

@@ -104,10 +104,11 @@ class Conv(nn.Module):
   """torch.nn.Conv2d(C, features, k, stride, padding=k//2) with PyTorch's default init and
   nn.Conv's variables ((k, k, C, features) kernel, bias).
 
-  Computed as the k*k windows side by side times the kernel: one matmul. The fence keeps the
-  input's gradient, a sum over the k*k windows, in one pass. Together they train the paper
+  On CPU computed as the k*k windows side by side times the kernel: one matmul, the input's
+  gradient (a sum over the k*k windows) fenced into one pass. Together they train the paper
   stem 2-4x faster than XLA:CPU's convolution (bench/RESULTS.md, "MBConv's gradient fused
-  nine times").
+  nine times"). Elsewhere the convolution itself: the windows side by side would hold k*k
+  copies of the input (0.7 GB a 25-frame video at the paper stem).
   """
 
   features: int
@@ -121,10 +122,19 @@ class Conv(nn.Module):
     k, c = self.kernel_size, x.shape[-1]
     kernel = self.param("kernel", torch_kernel_init, (k, k, c, self.features), self.param_dtype)
     bias = self.param("bias", torch_bias_init(k * k * c), (self.features,), self.param_dtype)
-    x = gradient_fence(x.astype(self.dtype))
-    patches = jnp.concatenate(windows(x, k, self.stride), axis=-1)
-    return patches @ kernel.reshape(k * k * c, self.features).astype(self.dtype) + bias.astype(
-      self.dtype)
+    kernel, stride = kernel.astype(self.dtype), self.stride
+
+    def as_matmul(x: jax.Array, kernel: jax.Array) -> jax.Array:
+      patches = jnp.concatenate(windows(gradient_fence(x), k, stride), axis=-1)
+      return patches @ kernel.reshape(k * k * c, self.features)
+
+    def as_convolution(x: jax.Array, kernel: jax.Array) -> jax.Array:
+      return jax.lax.conv_general_dilated(x, kernel, (stride, stride), [(k // 2, k // 2)] * 2,
+                                          dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    y = jax.lax.platform_dependent(x.astype(self.dtype), kernel, cpu=as_matmul,
+                                   default=as_convolution)
+    return y + bias.astype(self.dtype)
 
 
 def depthwise_conv(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
