@@ -1,5 +1,6 @@
 """Shared model layers: window/grid partitions, relative positions, attention, embeddings."""
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -120,3 +121,40 @@ def test_gradient_fence_survives_xla_cpu_compilation():
   x = jnp.ones((2, 8, 8, 4))
   grad = jax.jit(jax.grad(lambda x: jnp.sum(layers.gradient_fence(jnp.sin(x)) ** 2)))
   assert "conditional(" in grad.lower(x).compile().as_text()
+
+
+@pytest.mark.parametrize("use_bias", [True, False])
+def test_dense_is_flax_dense_on_any_leading_axes(use_bias):
+  # The same variables as nn.Dense, so checkpoints and the torch import carry over, and the
+  # same function of them, in value and gradient.
+  x = jax.random.normal(jax.random.key(0), (2, 3, 5, 8))
+  ours = layers.dense(6, 8, use_bias=use_bias)
+  variables = ours.init(jax.random.key(1), x)
+  flax_dense = nn.Dense(6, use_bias=use_bias)
+  assert jax.tree.map(jnp.shape, variables) == jax.tree.map(
+    jnp.shape, flax_dense.init(jax.random.key(1), x)
+  )
+
+  def loss(variables, x, module):
+    return jnp.sum(jnp.tanh(module.apply(variables, x)) ** 2)
+
+  for argnums in (0, 1):
+    got = jax.tree.leaves(jax.grad(loss, argnums)(variables, x, ours))
+    want = jax.tree.leaves(jax.grad(loss, argnums)(variables, x, flax_dense))
+    for g, w in zip(got, want, strict=True):
+      np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(
+    ours.apply(variables, x), flax_dense.apply(variables, x), rtol=1e-6, atol=1e-6
+  )
+
+
+def test_dense_kernel_gradient_does_not_transpose_the_output_gradient():
+  # Why Dense flattens: on (N, H, W, C) inputs XLA:CPU copied the output's gradient into a
+  # (features, N*H*W) layout for the kernel's gradient, a pass over the layer's largest tensor.
+  x = jnp.ones((2, 16, 16, 4))
+  module = layers.dense(32, 4)
+  variables = module.init(jax.random.key(0), x)
+  grad = jax.jit(jax.grad(lambda v: jnp.sum(jnp.tanh(module.apply(v, x)) ** 2)))
+  hlo = grad.lower(variables).compile().as_text()
+  assert "f32[32,512]" not in hlo and "f32[32,2,16,16]" not in hlo
+

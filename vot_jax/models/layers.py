@@ -32,6 +32,33 @@ def torch_bias_init(fan_in: int) -> Initializer:
   return init
 
 
+class Dense(nn.Module):
+  """nn.Dense (the same variables) with PyTorch's default initialisation, as one 2-D matmul.
+
+  The leading axes are flattened first: for a dot_general over several leading axes, XLA:CPU
+  forms the kernel's gradient from a transposed copy of the output's gradient (the largest
+  tensor of the layer), and for a 2-D one it reads both operands as they are
+  (bench/RESULTS.md, "Dense layers as 2-D matmuls").
+  """
+
+  features: int
+  fan_in: int
+  use_bias: bool = True
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    kernel = self.param("kernel", torch_kernel_init, (x.shape[-1], self.features),
+                        self.param_dtype)
+    y = x.reshape(-1, x.shape[-1]).astype(self.dtype) @ kernel.astype(self.dtype)
+    y = y.reshape(*x.shape[:-1], self.features)
+    if self.use_bias:
+      bias = self.param("bias", torch_bias_init(self.fan_in), (self.features,), self.param_dtype)
+      y = y + bias.astype(self.dtype)
+    return y
+
+
 def dense(
   features: int,
   fan_in: int,
@@ -40,17 +67,10 @@ def dense(
   dtype: Dtype = jnp.float32,
   param_dtype: Dtype = jnp.float32,
   name: str | None = None,
-) -> nn.Dense:
-  """nn.Dense with PyTorch's default initialisation (needs `fan_in` for the bias bound)."""
-  return nn.Dense(
-    features,
-    use_bias=use_bias,
-    dtype=dtype,
-    param_dtype=param_dtype,
-    kernel_init=torch_kernel_init,
-    bias_init=torch_bias_init(fan_in),
-    name=name,
-  )
+) -> Dense:
+  """A Dense layer with PyTorch's default initialisation (needs `fan_in` for the bias bound)."""
+  return Dense(features, fan_in, use_bias=use_bias, dtype=dtype, param_dtype=param_dtype,
+               name=name)
 
 
 def layer_norm(
