@@ -158,3 +158,12 @@ def test_dense_kernel_gradient_does_not_transpose_the_output_gradient():
   hlo = grad.lower(variables).compile().as_text()
   assert "f32[32,512]" not in hlo and "f32[32,2,16,16]" not in hlo
 
+
+def test_gelu_is_the_exact_gelu():
+  x = jnp.linspace(-12.0, 12.0, 20001)
+  np.testing.assert_allclose(layers.gelu(x), nn.gelu(x, approximate=False), rtol=1e-6,
+                             atol=1e-6)
+  np.testing.assert_allclose(jax.vmap(jax.grad(layers.gelu))(x),
+                             jax.vmap(jax.grad(lambda v: nn.gelu(v, approximate=False)))(x),
+                             rtol=1e-5, atol=1e-6)
+  assert layers.gelu(x.astype(jnp.bfloat16)).dtype == jnp.bfloat16

@@ -87,8 +87,12 @@ def layer_norm(
 
 
 def gelu(x: jax.Array) -> jax.Array:
-  """Exact (erf) GELU, as torch.nn.GELU()."""
-  return nn.gelu(x, approximate=False)
+  """Exact GELU in torch.nn.GELU()'s own form, x/2 (1 + erf(x/sqrt 2)).
+
+  nn.gelu(approximate=False) goes through erfc, which XLA:CPU evaluates at half erf's speed
+  (bench/RESULTS.md, "Dense layers as 2-D matmuls"); the two agree to 1e-6.
+  """
+  return 0.5 * x * (1 + jax.lax.erf(x * 0.7071067811865476))
 
 
 def relative_position_index(window: int) -> np.ndarray:
