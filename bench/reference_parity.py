@@ -308,8 +308,10 @@ def main() -> int:
   p.add_argument("ref_dir", help="checkout of cloudgripper/cloudgripper-push-1k")
   p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
   p.add_argument("--frames", type=int, default=25, help="frames of the one video (224 px)")
-  p.add_argument("--runs", type=int, default=3, help="timed runs of each")
-  p.add_argument("--warmup", type=int, default=1, help="untimed runs of each first")
+  p.add_argument("--runs", type=int, default=5, help="timed runs of each")
+  # Two: under tcmalloc the reference's first two runs fill its page heap (21-24 s against
+  # 11-13 s steady at 25 frames), and one of them in the timed runs flatters the project.
+  p.add_argument("--warmup", type=int, default=2, help="untimed runs of each first")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--no-timing", action="store_true", help="parity only")
   p.add_argument("--remat", action="store_true",
