@@ -168,7 +168,8 @@ def test_batch_norm_running_statistics_follow_torch():
 
     def record(next_fun, args, kwargs, context):
       if context.method_name == "__call__" and (context.module.name or "").endswith("_bn"):
-        inputs[context.module.name] = args[0]
+        # The map the BatchNorm normalises: its input plus the preceding layer's bias.
+        inputs[context.module.name] = args[0] + args[1]
       return next_fun(*args, **kwargs)
 
     with nn.intercept_methods(record):
@@ -183,6 +184,26 @@ def test_batch_norm_running_statistics_follow_torch():
     np.testing.assert_allclose(stats[name]["mean"], 0.1 * y.mean((0, 1, 2)), rtol=1e-4, atol=1e-5)
     want_var = 0.9 * 1.0 + 0.1 * y.var((0, 1, 2), ddof=1)
     np.testing.assert_allclose(stats[name]["var"], want_var, rtol=1e-5)
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_batch_norm_shift_is_a_bias_added_first(train):
+  # MBConv hands each layer's bias to the next BatchNorm instead of adding it to the map.
+  from vot_jax.models.maxvit import BatchNorm
+
+  x = jax.random.normal(jax.random.key(0), (3, 4, 4, 5)) * 2 + 1
+  shift = jax.random.normal(jax.random.key(1), (5,)) * 3
+  bn = BatchNorm(use_running_average=not train)
+  variables = bn.init(jax.random.key(2), x)
+  variables = {**variables, "batch_stats": {"mean": jnp.full((5,), 0.5), "var": jnp.full((5,), 2.0)}}
+  run = lambda *a: bn.apply(variables, *a, mutable=["batch_stats"])  # noqa: E731
+  (got, got_stats), (want, want_stats) = run(x, shift), run(x + shift)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  for g, w in zip(jax.tree.leaves(got_stats), jax.tree.leaves(want_stats), strict=True):
+    np.testing.assert_allclose(g, w, rtol=1e-6, atol=1e-6)
+  if train:  # the bias cancels out of the normalised map: its gradient is zero
+    grad = jax.grad(lambda b: jnp.sum(jnp.sin(run(x, b)[0])))(shift)
+    np.testing.assert_array_equal(grad, np.zeros(5))
 
 
 def test_batch_norm_normalises_with_the_biased_batch_variance():

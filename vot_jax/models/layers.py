@@ -44,6 +44,8 @@ class Dense(nn.Module):
   features: int
   fan_in: int
   use_bias: bool = True
+  # False: the bias is created but left to the caller (a BatchNorm's `shift`).
+  add_bias: bool = True
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -55,7 +57,8 @@ class Dense(nn.Module):
     y = y.reshape(*x.shape[:-1], self.features)
     if self.use_bias:
       bias = self.param("bias", torch_bias_init(self.fan_in), (self.features,), self.param_dtype)
-      y = y + bias.astype(self.dtype)
+      if self.add_bias:
+        y = y + bias.astype(self.dtype)
     return y
 
 
@@ -64,13 +67,14 @@ def dense(
   fan_in: int,
   *,
   use_bias: bool = True,
+  add_bias: bool = True,
   dtype: Dtype = jnp.float32,
   param_dtype: Dtype = jnp.float32,
   name: str | None = None,
 ) -> Dense:
   """A Dense layer with PyTorch's default initialisation (needs `fan_in` for the bias bound)."""
-  return Dense(features, fan_in, use_bias=use_bias, dtype=dtype, param_dtype=param_dtype,
-               name=name)
+  return Dense(features, fan_in, use_bias=use_bias, add_bias=add_bias, dtype=dtype,
+               param_dtype=param_dtype, name=name)
 
 
 def layer_norm(

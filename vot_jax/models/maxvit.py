@@ -155,6 +155,8 @@ class DepthwiseConv(nn.Module):
 
   kernel_size: int = 3
   stride: int = 1
+  # False: the bias is created but left to the caller (a BatchNorm's `shift`).
+  add_bias: bool = True
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -163,8 +165,8 @@ class DepthwiseConv(nn.Module):
     k, c = self.kernel_size, x.shape[-1]
     kernel = self.param("kernel", torch_kernel_init, (k, k, 1, c), self.param_dtype)
     bias = self.param("bias", torch_bias_init(k * k), (c,), self.param_dtype)
-    x = x.astype(self.dtype)
-    return depthwise_conv(x, kernel.astype(self.dtype), self.stride) + bias.astype(self.dtype)
+    y = depthwise_conv(x.astype(self.dtype), kernel.astype(self.dtype), self.stride)
+    return y + bias.astype(self.dtype) if self.add_bias else y
 
 
 class BatchNorm(nn.Module):
@@ -176,6 +178,11 @@ class BatchNorm(nn.Module):
   2-frame batch, more on smaller batches). The variables are nn.BatchNorm's ("params"
   scale/bias, "batch_stats" mean/var, float32), so checkpoints and parameter counts carry over.
   Statistics are reduced in float32 whatever `dtype` is.
+
+  `shift` is a per-channel bias to add to `x` first (the preceding layer's). Training-mode
+  normalisation removes it exactly, so it enters only the running mean and the eval-mode
+  output; adding it to the map would cost a pass over the map, and a reduction for its
+  gradient, which is zero.
   """
 
   use_running_average: bool
@@ -185,16 +192,17 @@ class BatchNorm(nn.Module):
   param_dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x: jax.Array) -> jax.Array:
+  def __call__(self, x: jax.Array, shift: jax.Array | None = None) -> jax.Array:
     c = x.shape[-1]
     axes = tuple(range(x.ndim - 1))
+    shift = jnp.zeros((c,), jnp.float32) if shift is None else shift.astype(jnp.float32)
     ra_mean = self.variable("batch_stats", "mean", jnp.zeros, (c,), jnp.float32)
     ra_var = self.variable("batch_stats", "var", jnp.ones, (c,), jnp.float32)
     scale = self.param("scale", nn.initializers.ones, (c,), self.param_dtype)
     bias = self.param("bias", nn.initializers.zeros, (c,), self.param_dtype)
     x32 = x.astype(jnp.float32)
     if self.use_running_average:
-      mean, var = ra_mean.value, ra_var.value
+      mean, var = ra_mean.value - shift, ra_var.value
     else:
       n = x.size // c
       if n < 2:
@@ -205,7 +213,7 @@ class BatchNorm(nn.Module):
       # init() only creates the variables (as nn.BatchNorm): the first step starts from 0 / 1.
       if not self.is_initializing():
         m = self.momentum
-        ra_mean.value = (1 - m) * ra_mean.value + m * mean
+        ra_mean.value = (1 - m) * ra_mean.value + m * (mean + shift)
         ra_var.value = (1 - m) * ra_var.value + m * var * (n / (n - 1))
     mul = jax.lax.rsqrt(var + self.epsilon) * scale.astype(jnp.float32)
     return ((x32 - mean) * mul + bias.astype(jnp.float32)).astype(self.dtype)
@@ -228,6 +236,11 @@ class SqueezeExcitation(nn.Module):
     return x * gate
 
 
+def _bias(layer: nn.Module) -> jax.Array:
+  """The bias of a layer already called (its `add_bias=False` output lacks it)."""
+  return layer.variables["params"]["bias"]
+
+
 class MBConv(nn.Module):
   """1x1 expand -> BN -> GELU -> 3x3 depthwise (stride 2 if downsampling) -> BN -> GELU -> SE
   -> 1x1 project -> BN; residual only when the shape is kept (as the reference)."""
@@ -247,14 +260,17 @@ class MBConv(nn.Module):
     # 1x1 convolutions as Dense layers: the same map, and a faster gradient on CPU.
     # The two fences keep XLA:CPU from recomputing the BatchNorm and GELU gradients once per
     # use, in the 1x1 convolution's two products and in each of the depthwise's nine taps.
-    y = gradient_fence(dense(hidden, dim_in, name="expand", **kw)(x))
-    y = gelu(BatchNorm(not train, name="expand_bn", **kw)(y))
+    # Each layer's bias goes to the BatchNorm after it as its `shift`, not onto the map.
+    expand = dense(hidden, dim_in, add_bias=False, name="expand", **kw)
+    y = gradient_fence(expand(x))
+    y = gelu(BatchNorm(not train, name="expand_bn", **kw)(y, _bias(expand)))
     stride = 2 if self.downsample else 1
-    y = gradient_fence(DepthwiseConv(3, stride, name="depthwise", **kw)(y))
-    y = gelu(BatchNorm(not train, name="depthwise_bn", **kw)(y))
+    depthwise = DepthwiseConv(3, stride, add_bias=False, name="depthwise", **kw)
+    y = gradient_fence(depthwise(y))
+    y = gelu(BatchNorm(not train, name="depthwise_bn", **kw)(y, _bias(depthwise)))
     y = SqueezeExcitation(int(hidden * self.shrinkage), name="se", **kw)(y)
-    y = dense(self.features, hidden, name="project", **kw)(y)
-    y = BatchNorm(not train, name="project_bn", **kw)(y)
+    project = dense(self.features, hidden, add_bias=False, name="project", **kw)
+    y = BatchNorm(not train, name="project_bn", **kw)(project(y), _bias(project))
     if dim_in == self.features and not self.downsample:
       y = y + x
     return y
