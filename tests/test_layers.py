@@ -128,7 +128,7 @@ def test_dense_is_flax_dense_on_any_leading_axes(use_bias):
   # The same variables as nn.Dense, so checkpoints and the torch import carry over, and the
   # same function of them, in value and gradient.
   x = jax.random.normal(jax.random.key(0), (2, 3, 5, 8))
-  ours = layers.dense(6, 8, use_bias=use_bias)
+  ours = layers.Dense(6, use_bias=use_bias)
   variables = ours.init(jax.random.key(1), x)
   flax_dense = nn.Dense(6, use_bias=use_bias)
   assert jax.tree.map(jnp.shape, variables) == jax.tree.map(
@@ -152,7 +152,7 @@ def test_dense_kernel_gradient_does_not_transpose_the_output_gradient():
   # Why Dense flattens: on (N, H, W, C) inputs XLA:CPU copied the output's gradient into a
   # (features, N*H*W) layout for the kernel's gradient, a pass over the layer's largest tensor.
   x = jnp.ones((2, 16, 16, 4))
-  module = layers.dense(32, 4)
+  module = layers.Dense(32)
   variables = module.init(jax.random.key(0), x)
   grad = jax.jit(jax.grad(lambda v: jnp.sum(jnp.tanh(module.apply(v, x)) ** 2)))
   hlo = grad.lower(variables).compile().as_text()

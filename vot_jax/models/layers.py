@@ -42,7 +42,6 @@ class Dense(nn.Module):
   """
 
   features: int
-  fan_in: int
   use_bias: bool = True
   # False: the bias is created but left to the caller (a BatchNorm's `shift`).
   add_bias: bool = True
@@ -56,25 +55,11 @@ class Dense(nn.Module):
     y = x.reshape(-1, x.shape[-1]).astype(self.dtype) @ kernel.astype(self.dtype)
     y = y.reshape(*x.shape[:-1], self.features)
     if self.use_bias:
-      bias = self.param("bias", torch_bias_init(self.fan_in), (self.features,), self.param_dtype)
+      bias = self.param("bias", torch_bias_init(x.shape[-1]), (self.features,),
+                        self.param_dtype)
       if self.add_bias:
         y = y + bias.astype(self.dtype)
     return y
-
-
-def dense(
-  features: int,
-  fan_in: int,
-  *,
-  use_bias: bool = True,
-  add_bias: bool = True,
-  dtype: Dtype = jnp.float32,
-  param_dtype: Dtype = jnp.float32,
-  name: str | None = None,
-) -> Dense:
-  """A Dense layer with PyTorch's default initialisation (needs `fan_in` for the bias bound)."""
-  return Dense(features, fan_in, use_bias=use_bias, add_bias=add_bias, dtype=dtype,
-               param_dtype=param_dtype, name=name)
 
 
 def layer_norm(
@@ -190,10 +175,10 @@ class FeedForward(nn.Module):
     dim = x.shape[-1]
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
     x = layer_norm(use_bias=self.norm_bias, name="norm", **kw)(x)
-    x = dense(dim * self.mult, dim, name="fc1", **kw)(x)
+    x = Dense(dim * self.mult, name="fc1", **kw)(x)
     x = gelu(x)
     x = nn.Dropout(self.dropout, deterministic=not train)(x)
-    x = dense(dim, dim * self.mult, name="fc2", **kw)(x)
+    x = Dense(dim, name="fc2", **kw)(x)
     return nn.Dropout(self.dropout, deterministic=not train)(x)
 
 

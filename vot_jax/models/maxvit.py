@@ -19,12 +19,12 @@ import jax
 import jax.numpy as jnp
 
 from vot_jax.models.layers import (
+  Dense,
   Dtype,
   FeedForward,
   attention,
   block_merge,
   block_partition,
-  dense,
   gelu,
   gradient_fence,
   grid_merge,
@@ -231,8 +231,8 @@ class SqueezeExcitation(nn.Module):
     dim = x.shape[-1]
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype, "use_bias": False}
     gate = jnp.mean(x, axis=(1, 2), keepdims=True)
-    gate = nn.silu(dense(self.hidden, dim, name="reduce", **kw)(gate))
-    gate = nn.sigmoid(dense(dim, self.hidden, name="expand", **kw)(gate))
+    gate = nn.silu(Dense(self.hidden, name="reduce", **kw)(gate))
+    gate = nn.sigmoid(Dense(dim, name="expand", **kw)(gate))
     return x * gate
 
 
@@ -261,7 +261,7 @@ class MBConv(nn.Module):
     # The two fences keep XLA:CPU from recomputing the BatchNorm and GELU gradients once per
     # use, in the 1x1 convolution's two products and in each of the depthwise's nine taps.
     # Each layer's bias goes to the BatchNorm after it as its `shift`, not onto the map.
-    expand = dense(hidden, dim_in, add_bias=False, name="expand", **kw)
+    expand = Dense(hidden, add_bias=False, name="expand", **kw)
     y = gradient_fence(expand(x))
     y = gelu(BatchNorm(not train, name="expand_bn", **kw)(y, _bias(expand)))
     stride = 2 if self.downsample else 1
@@ -269,7 +269,7 @@ class MBConv(nn.Module):
     y = gradient_fence(depthwise(y))
     y = gelu(BatchNorm(not train, name="depthwise_bn", **kw)(y, _bias(depthwise)))
     y = SqueezeExcitation(int(hidden * self.shrinkage), name="se", **kw)(y)
-    project = dense(self.features, hidden, add_bias=False, name="project", **kw)
+    project = Dense(self.features, add_bias=False, name="project", **kw)
     y = BatchNorm(not train, name="project_bn", **kw)(project(y), _bias(project))
     if dim_in == self.features and not self.downsample:
       y = y + x
@@ -298,7 +298,7 @@ class WindowAttention(nn.Module):
     x = layer_norm(use_bias=False, name="norm", **kw)(x)
     # The fence: q, k and v's gradients are added into one before the projection's two
     # products; unfenced, XLA:CPU fused that sum into a slow transposing copy.
-    qkv = gradient_fence(dense(3 * dim, dim, use_bias=False, name="qkv", **kw)(x))
+    qkv = gradient_fence(Dense(3 * dim, use_bias=False, name="qkv", **kw)(x))
     qkv = qkv.reshape(b * nh * nw, wh * ww, 3, heads, self.dim_head)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
     table = self.param(
@@ -315,7 +315,7 @@ class WindowAttention(nn.Module):
       dropout_rng=self.make_rng("dropout") if train and self.dropout else None,
     )
     out = out.reshape(b, nh, nw, wh, ww, dim)
-    out = dense(dim, dim, use_bias=False, name="out", **kw)(out)
+    out = Dense(dim, use_bias=False, name="out", **kw)(out)
     return nn.Dropout(self.dropout, deterministic=not train)(out)
 
 

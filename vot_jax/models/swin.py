@@ -15,12 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from vot_jax.models.layers import (
+  Dense,
   Dtype,
   FeedForward,
   attention,
   block_merge,
   block_partition,
-  dense,
   gradient_fence,
   layer_norm,
   relative_position_index,
@@ -110,7 +110,7 @@ class SwinWindowAttention(nn.Module):
       x = jnp.roll(x, (-shift, -shift), axis=(1, 2))
     # The fence: q, k and v's gradients are added into one before the projection's two
     # products; unfenced, XLA:CPU fused that sum into a slow transposing copy.
-    qkv = gradient_fence(dense(3 * inner, dim, use_bias=False, name="qkv", **kw)(x))
+    qkv = gradient_fence(Dense(3 * inner, use_bias=False, name="qkv", **kw)(x))
     windows = block_partition(qkv, win)
     n_windows = windows.shape[1] * windows.shape[2]
     qkv = windows.reshape(b * n_windows, win * win, 3, self.heads, self.head_dim)
@@ -125,7 +125,7 @@ class SwinWindowAttention(nn.Module):
       mask = jnp.broadcast_to(m[None], (b, *m.shape)).reshape(b * n_windows, *m.shape[1:])
     out = attention(q, k, v, bias=bias, mask=mask)
     out = block_merge(out.reshape(b, h // win, w // win, win, win, inner))
-    out = dense(dim, inner, name="out", **kw)(out)
+    out = Dense(dim, name="out", **kw)(out)
     if self.shifted:
       out = jnp.roll(out, (shift, shift), axis=(1, 2))
     return out

@@ -10,7 +10,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from vot_jax.models.layers import Dtype, FeedForward, attention, dense, layer_norm
+from vot_jax.models.layers import Dense, Dtype, FeedForward, attention, layer_norm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,10 +52,10 @@ class MultiQueryAttention(nn.Module):
     b, length, dim = x.shape
     inner = self.heads * self.dim_head
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
-    q = dense(inner, dim, use_bias=False, name="q", **kw)(
+    q = Dense(inner, use_bias=False, name="q", **kw)(
       layer_norm(use_bias=False, name="norm", **kw)(x)
     )
-    kv = dense(2 * self.dim_head, dim, use_bias=False, name="kv", **kw)(x)
+    kv = Dense(2 * self.dim_head, use_bias=False, name="kv", **kw)(x)
     q = q.reshape(b, length, self.heads, self.dim_head)
     k, v = jnp.split(kv.reshape(b, length, 1, 2 * self.dim_head), 2, axis=-1)
     out = attention(
@@ -67,7 +67,7 @@ class MultiQueryAttention(nn.Module):
       deterministic=not train,
       dropout_rng=self.make_rng("dropout") if train and self.dropout else None,
     )
-    out = dense(dim, inner, use_bias=False, name="out", **kw)(out.reshape(b, length, inner))
+    out = Dense(dim, use_bias=False, name="out", **kw)(out.reshape(b, length, inner))
     return nn.Dropout(self.dropout, deterministic=not train)(out)
 
 
