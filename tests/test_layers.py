@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.ad_checkpoint import print_saved_residuals
 
 from vot_jax.models import layers
 
@@ -167,3 +168,62 @@ def test_gelu_is_the_exact_gelu():
                              jax.vmap(jax.grad(lambda v: nn.gelu(v, approximate=False)))(x),
                              rtol=1e-5, atol=1e-6)
   assert layers.gelu(x.astype(jnp.bfloat16)).dtype == jnp.bfloat16
+
+
+@pytest.mark.parametrize("use_bias", [True, False])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_layer_norm_is_flax_layer_norm(use_bias, dtype):
+  # The same variables as nn.LayerNorm (checkpoints and the torch import carry over) and the
+  # same function of them, in value and gradient.
+  x = jax.random.normal(jax.random.key(0), (2, 5, 7, 16)) * 3 + 1
+  ours = layers.LayerNorm(use_bias=use_bias, dtype=dtype)
+  flax_norm = nn.LayerNorm(epsilon=layers.LN_EPSILON, use_bias=use_bias, dtype=dtype)
+  variables = flax_norm.init(jax.random.key(1), x)
+  assert jax.tree.map(jnp.shape, ours.init(jax.random.key(1), x)) == jax.tree.map(
+    jnp.shape, variables
+  )
+  variables = jax.tree.map(
+    lambda v: v + jax.random.normal(jax.random.key(2), v.shape), variables
+  )
+
+  def loss(variables, x, module):
+    return jnp.sum(jnp.sin(module.apply(variables, x).astype(jnp.float32)) * x)
+
+  got, want = ours.apply(variables, x), flax_norm.apply(variables, x)
+  assert got.dtype == dtype
+  tol = 1e-5 if dtype == jnp.float32 else 2e-2
+  np.testing.assert_allclose(got.astype(np.float32), want.astype(np.float32), rtol=tol, atol=tol)
+  for argnums in (0, 1):
+    got = jax.tree.leaves(jax.grad(loss, argnums)(variables, x, ours))
+    want = jax.tree.leaves(jax.grad(loss, argnums)(variables, x, flax_norm))
+    for g, w in zip(got, want, strict=True):
+      np.testing.assert_allclose(g, w, rtol=tol, atol=tol * 10)
+
+
+def test_softmax_is_jax_softmax_in_value_and_gradient():
+  logits = jax.random.normal(jax.random.key(0), (3, 4, 9)) * 4
+  weights = jax.random.normal(jax.random.key(1), logits.shape)
+  np.testing.assert_allclose(layers.softmax(logits), jax.nn.softmax(logits), rtol=1e-6)
+  np.testing.assert_allclose(
+    jax.grad(lambda v: jnp.sum(layers.softmax(v) ** 2 * weights))(logits),
+    jax.grad(lambda v: jnp.sum(jax.nn.softmax(v) ** 2 * weights))(logits),
+    rtol=1e-5,
+    atol=1e-7,
+  )
+
+
+def _saved(fn, *args, capsys) -> list[str]:
+  print_saved_residuals(fn, *args)
+  return [line.split()[0] for line in capsys.readouterr().out.splitlines()]
+
+
+def test_gelu_layer_norm_and_softmax_gradients_keep_what_torchs_keep(capsys):
+  # By autodiff XLA keeps three maps of a GELU's size, four of a LayerNorm's (x - mean,
+  # x * x, the scaled map, the output) and the softmax's exponentials: a fifth of the paper
+  # Swin-T step's temporaries (bench/RESULTS.md, "Keeping what torch keeps").
+  x = jnp.ones((2, 6, 8))
+  assert _saved(layers.gelu, x, capsys=capsys) == ["f32[2,6,8]"]
+  assert _saved(layers.softmax, x, capsys=capsys) == ["f32[2,6,8]"]
+  scale, bias = jnp.ones(8), jnp.zeros(8)
+  saved = _saved(lambda x, s, b: layers.normalize(x, s, b, 1e-5, jnp.float32), x, scale, bias, capsys=capsys)
+  assert sorted(saved) == sorted(["f32[2,6,8]", "f32[2,6,1]", "f32[2,6,1]", "f32[8]", "f32[8]"])

@@ -73,7 +73,8 @@ def test_depthwise_conv_gradient_saves_only_its_input_and_kernel(stride, capsys)
 
 def test_mbconv_gradient_does_not_write_out_the_depthwise_windows():
   # Written out, the nine windows of the 3x3 depthwise convolution are nine more copies of
-  # the expanded map: measured 18.3 maps of temporaries with them, 13.5-13.9 without.
+  # the expanded map: measured 18.3 maps of temporaries with them, 13.5-13.9 without (12.5
+  # since the GELU keeps only its input).
   mbconv = MBConv(8, downsample=False)
   x = jax.random.normal(jax.random.key(0), (2, 16, 16, 8))
   variables = mbconv.init(jax.random.key(1), x)

@@ -7,7 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vot_jax.models.swin import Swin, SwinConfig, SwinWindowAttention, shifted_window_mask
+from vot_jax.models.swin import (
+  Swin,
+  SwinBlock,
+  SwinConfig,
+  SwinWindowAttention,
+  shifted_window_mask,
+)
 
 
 def _allowed(p, q, h, w, win, shift):
@@ -67,3 +73,19 @@ def test_swin_encoder_shape_and_bad_sizes():
     config.check_image_size(40)
   with pytest.raises(ValueError, match="must be even"):
     SwinConfig(depths=(2, 3, 6, 2))
+
+
+@pytest.mark.parametrize("shifted", [False, True])
+def test_swin_block_gradient_keeps_what_torchs_keeps(shifted):
+  # By autodiff the GELU, the two LayerNorms and the softmax keep extra copies of their maps
+  # for the backward pass: 34.4 input-sized maps of temporaries; with the custom VJPs 23.1,
+  # and 4.75 -> 3.65 GB for the paper Swin-T step (bench/RESULTS.md, "Keeping what torch keeps").
+  block = SwinBlock(2, 16, 7, shifted)
+  x = jax.random.normal(jax.random.key(0), (2, 14, 14, 32))
+  params = block.init(jax.random.key(1), x)["params"]
+
+  def loss(params, x):
+    return jnp.sum(block.apply({"params": params}, x) ** 2)
+
+  compiled = jax.jit(jax.grad(loss, argnums=(0, 1))).lower(params, x).compile()
+  assert compiled.memory_analysis().temp_size_in_bytes < 28 * x.nbytes

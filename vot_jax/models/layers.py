@@ -4,6 +4,7 @@ Initialisers follow PyTorch's defaults (the reference is trained from scratch wi
 0..255 pixels), so the starting point of training matches the reference, not only its shapes.
 """
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -17,6 +18,8 @@ Initializer = Callable[..., jax.Array]
 
 # torch.nn.LayerNorm / F.layer_norm default epsilon.
 LN_EPSILON = 1e-5
+_SQRT_HALF = 0.7071067811865476
+_INV_SQRT_2PI = 0.3989422804014327
 
 # PyTorch's default Linear/Conv weight init, kaiming_uniform(a=sqrt(5)), is U(-1/sqrt(fan_in), ...).
 torch_kernel_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
@@ -62,26 +65,121 @@ class Dense(nn.Module):
     return y
 
 
-def layer_norm(
-  *, use_bias: bool, dtype: Dtype, param_dtype: Dtype, name: str | None = None
-) -> nn.LayerNorm:
-  """LayerNorm with torch's epsilon; statistics are reduced in float32 under bfloat16.
+def tied(x: jax.Array, g: jax.Array) -> jax.Array:
+  """`x + 0 * g` (one element of g where the shapes differ): x's value, computed after g.
+
+  A backward pass that recomputes part of its forward from a saved input uses this: from
+  plain `x`, XLA merges the recomputation with the forward's as a common subexpression and
+  keeps the forward's intermediates alive until the backward pass after all. The whole of g
+  where it has x's shape: an extra scalar read of g splits the fusions that produce it.
+  """
+  zero = 0 * (g if g.shape == x.shape else g.ravel()[0])
+  return x + zero.astype(x.dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def normalize(
+  x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float, dtype: Dtype
+) -> jax.Array:
+  """LayerNorm of the last axis, (x - mean) / sqrt(var + epsilon) * scale + bias, as `dtype`.
+
+  Statistics in float32 whatever x's dtype. The gradient keeps x and
+  the two per-row statistics, as torch's does: by autodiff XLA keeps x - mean, x * x and the
+  scaled map besides, three maps per norm (bench/RESULTS.md, "Keeping what torch keeps").
+  """
+  return _normalize_fwd(x, scale, bias, epsilon, dtype)[0]
+
+
+def _normalize_fwd(x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float, dtype: Dtype):
+  x32 = x.astype(jnp.float32)
+  mean = x32.mean(-1, keepdims=True)
+  rstd = jax.lax.rsqrt(jnp.square(x32 - mean).mean(-1, keepdims=True) + epsilon)
+  y = (x32 - mean) * (rstd * scale.astype(jnp.float32)) + bias.astype(jnp.float32)
+  return y.astype(dtype), (x, mean, rstd, scale, bias)
+
+
+def _normalize_bwd(epsilon: float, dtype: Dtype, saved: tuple[jax.Array, ...], g: jax.Array):
+  del epsilon, dtype
+  x, mean, rstd, scale, bias = saved
+  axes = tuple(range(x.ndim - 1))
+  xhat = (tied(x, g).astype(jnp.float32) - mean) * rstd
+  g32 = g.astype(jnp.float32)
+  g_xhat = g32 * scale.astype(jnp.float32)
+  gx = rstd * (
+    g_xhat - g_xhat.mean(-1, keepdims=True) - xhat * (g_xhat * xhat).mean(-1, keepdims=True)
+  )
+  g_scale = (g32 * xhat).sum(axes).astype(scale.dtype)
+  return gx.astype(x.dtype), g_scale, g32.sum(axes).astype(bias.dtype)
+
+
+normalize.defvjp(_normalize_fwd, _normalize_bwd)
+
+
+class LayerNorm(nn.Module):
+  """torch.nn.LayerNorm of the last axis (epsilon 1e-5), with nn.LayerNorm's variables.
 
   The reference's own LayerNorm has a learned gain and a fixed zero bias (`use_bias=False`);
   Swin uses torch.nn.LayerNorm (`use_bias=True`).
   """
-  return nn.LayerNorm(
-    epsilon=LN_EPSILON, use_bias=use_bias, dtype=dtype, param_dtype=param_dtype, name=name
-  )
+
+  use_bias: bool
+  epsilon: float = LN_EPSILON
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    c = x.shape[-1]
+    scale = self.param("scale", nn.initializers.ones, (c,), self.param_dtype)
+    bias = (
+      self.param("bias", nn.initializers.zeros, (c,), self.param_dtype)
+      if self.use_bias
+      else jnp.zeros((c,), self.param_dtype)
+    )
+    return normalize(x, scale, bias, self.epsilon, self.dtype)
 
 
+@jax.custom_vjp
 def gelu(x: jax.Array) -> jax.Array:
   """Exact GELU in torch.nn.GELU()'s own form, x/2 (1 + erf(x/sqrt 2)).
 
   nn.gelu(approximate=False) goes through erfc, which XLA:CPU evaluates at half erf's speed
-  (bench/RESULTS.md, "Dense layers as 2-D matmuls"); the two agree to 1e-6.
+  (bench/RESULTS.md, "Dense layers as 2-D matmuls"); the two agree to 1e-6. The gradient
+  keeps x alone, as torch's does; by autodiff XLA keeps three maps of x's size.
   """
-  return 0.5 * x * (1 + jax.lax.erf(x * 0.7071067811865476))
+  return 0.5 * x * (1 + jax.lax.erf(x * _SQRT_HALF))
+
+
+def _gelu_fwd(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+  return gelu(x), x
+
+
+def _gelu_bwd(x: jax.Array, g: jax.Array) -> tuple[jax.Array]:
+  x = tied(x, g)
+  cdf = 0.5 * (1 + jax.lax.erf(x * _SQRT_HALF))
+  pdf = _INV_SQRT_2PI * jnp.exp(-0.5 * x * x)
+  return (g * (cdf + x * pdf),)
+
+
+gelu.defvjp(_gelu_fwd, _gelu_bwd)
+
+
+@jax.custom_vjp
+def softmax(logits: jax.Array) -> jax.Array:
+  """Softmax over the last axis; its gradient keeps only the probabilities, as torch's does."""
+  return jax.nn.softmax(logits, axis=-1)
+
+
+def _softmax_fwd(logits: jax.Array) -> tuple[jax.Array, jax.Array]:
+  probs = jax.nn.softmax(logits, axis=-1)
+  return probs, probs
+
+
+def _softmax_bwd(probs: jax.Array, g: jax.Array) -> tuple[jax.Array]:
+  return (probs * (g - (g * probs).sum(-1, keepdims=True)),)
+
+
+softmax.defvjp(_softmax_fwd, _softmax_bwd)
 
 
 def relative_position_index(window: int) -> np.ndarray:
@@ -138,13 +236,11 @@ def attention(
 ) -> jax.Array:
   """Scaled dot-product attention, q (B, T, N, H), k/v (B, S, K, H) with N % K == 0.
 
-  bias/mask broadcast to (B, N, T, S). Without dropout on the attention weights this is
-  `jax.nn.dot_product_attention` (softmax in float32); the reference drops attention weights
-  in training, which that function cannot do, so then the same maths is written out here,
-  also with the softmax in float32.
+  bias/mask broadcast to (B, N, T, S). The maths of `jax.nn.dot_product_attention` (softmax
+  in float32), written out: the reference drops attention weights in training, which that
+  function cannot do, and its gradient keeps the softmax's exponentials beside the
+  probabilities, here only the probabilities.
   """
-  if deterministic or dropout_rate == 0.0:
-    return jax.nn.dot_product_attention(q, k, v, bias=bias, mask=mask)
   n, kv_heads = q.shape[-2], k.shape[-2]
   if kv_heads != n:
     k = jnp.repeat(k, n // kv_heads, axis=-2)
@@ -155,10 +251,11 @@ def attention(
     logits = logits + bias.astype(jnp.float32)
   if mask is not None:
     logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
-  probs = jax.nn.softmax(logits, axis=-1)
-  keep = jax.random.bernoulli(dropout_rng, 1.0 - dropout_rate, probs.shape)
-  probs = jnp.where(keep, probs / (1.0 - dropout_rate), 0.0).astype(v.dtype)
-  return jnp.einsum("bnts,bsnh->btnh", probs, v)
+  probs = softmax(logits)
+  if not deterministic and dropout_rate > 0.0:
+    keep = jax.random.bernoulli(dropout_rng, 1.0 - dropout_rate, probs.shape)
+    probs = jnp.where(keep, probs / (1.0 - dropout_rate), 0.0)
+  return jnp.einsum("bnts,bsnh->btnh", probs.astype(v.dtype), v)
 
 
 class FeedForward(nn.Module):
@@ -174,7 +271,7 @@ class FeedForward(nn.Module):
   def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
     dim = x.shape[-1]
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
-    x = layer_norm(use_bias=self.norm_bias, name="norm", **kw)(x)
+    x = LayerNorm(use_bias=self.norm_bias, name="norm", **kw)(x)
     x = Dense(dim * self.mult, name="fc1", **kw)(x)
     x = gelu(x)
     x = nn.Dropout(self.dropout, deterministic=not train)(x)
@@ -256,10 +353,8 @@ def rematerialised(block: nn.Module, x: jax.Array, *static: Any) -> jax.Array:
     return nn.vjp(recomputed, module, x)
 
   def backward(vjp_fn, g: jax.Array):
-    zero = 0 * jnp.ravel(g)[0]
-
     def tie(saved: jax.Array) -> jax.Array:
-      return saved + zero.astype(saved.dtype) if jnp.issubdtype(saved.dtype, jnp.floating) else saved
+      return tied(saved, g) if jnp.issubdtype(saved.dtype, jnp.floating) else saved
 
     return jax.tree.map(tie, vjp_fn)(g)
 

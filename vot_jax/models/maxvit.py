@@ -23,6 +23,7 @@ from vot_jax.models.layers import (
   Dense,
   Dtype,
   FeedForward,
+  LayerNorm,
   attention,
   block_merge,
   block_partition,
@@ -30,9 +31,9 @@ from vot_jax.models.layers import (
   gradient_fence,
   grid_merge,
   grid_partition,
-  layer_norm,
   relative_position_index,
   rematerialised,
+  tied,
   torch_bias_init,
   torch_kernel_init,
 )
@@ -188,9 +189,8 @@ def _depthwise_conv_fwd(x: jax.Array, kernel: jax.Array, stride: int):
 
 def _depthwise_conv_bwd(stride: int, saved: tuple[jax.Array, jax.Array], g: jax.Array):
   x, kernel = saved
-  # x + 0 * g[0] is x, but not the same expression as the forward's x: without it XLA merges
-  # the two passes' windows as common subexpressions and writes them out again.
-  x = x + (0 * g.ravel()[0]).astype(x.dtype)
+  # Without the tie XLA merges the two passes' windows and writes them out again.
+  x = tied(x, g)
   _, vjp = jax.vjp(lambda x, kernel: _depthwise_taps(x, kernel, stride), x, kernel)
   return vjp(g)
 
@@ -343,7 +343,7 @@ class WindowAttention(nn.Module):
       raise ValueError(f"WindowAttention: windows must be square, got {wh}x{ww}")
     heads = dim // self.dim_head
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
-    x = layer_norm(use_bias=False, name="norm", **kw)(x)
+    x = LayerNorm(use_bias=False, name="norm", **kw)(x)
     # The fence: q, k and v's gradients are added into one before the projection's two
     # products; unfenced, XLA:CPU fused that sum into a slow transposing copy.
     qkv = gradient_fence(Dense(3 * dim, use_bias=False, name="qkv", **kw)(x))

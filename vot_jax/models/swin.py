@@ -18,11 +18,11 @@ from vot_jax.models.layers import (
   Dense,
   Dtype,
   FeedForward,
+  LayerNorm,
   attention,
   block_merge,
   block_partition,
   gradient_fence,
-  layer_norm,
   relative_position_index,
   rematerialised,
   torch_bias_init,
@@ -142,7 +142,7 @@ class SwinBlock(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
-    y = layer_norm(use_bias=True, name="norm", **kw)(x)
+    y = LayerNorm(use_bias=True, name="norm", **kw)(x)
     x = x + SwinWindowAttention(
       self.heads, self.head_dim, self.window, self.shifted, name="attention", **kw
     )(y)

@@ -10,7 +10,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from vot_jax.models.layers import Dense, Dtype, FeedForward, attention, layer_norm
+from vot_jax.models.layers import Dense, Dtype, FeedForward, LayerNorm, attention
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +53,7 @@ class MultiQueryAttention(nn.Module):
     inner = self.heads * self.dim_head
     kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
     q = Dense(inner, use_bias=False, name="q", **kw)(
-      layer_norm(use_bias=False, name="norm", **kw)(x)
+      LayerNorm(use_bias=False, name="norm", **kw)(x)
     )
     kv = Dense(2 * self.dim_head, use_bias=False, name="kv", **kw)(x)
     q = q.reshape(b, length, self.heads, self.dim_head)

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vot_jax.config import GRID, PRESETS, VARIANTS
-from vot_jax.models.layers import Dense, Dtype, layer_norm, posemb_sincos_1d
+from vot_jax.models.layers import Dense, Dtype, LayerNorm, posemb_sincos_1d
 from vot_jax.models.maxvit import MaxViT, MaxViTConfig
 from vot_jax.models.swin import Swin, SwinConfig
 from vot_jax.models.temporal import TemporalConfig, TemporalTransformer
@@ -74,7 +74,7 @@ class VOT(nn.Module):
     # They are ~2% of the FLOPs.
     f32 = {"dtype": jnp.float32, "param_dtype": self.param_dtype}
     self.transformer = TemporalTransformer(self.temporal, **f32)
-    self.norm = layer_norm(use_bias=False, **f32)
+    self.norm = LayerNorm(use_bias=False, **f32)
     self.head = Dense(GRID[0] * GRID[1], **f32)
 
   def _check_video(self, video: jax.Array) -> None:
