@@ -227,3 +227,15 @@ def test_gelu_layer_norm_and_softmax_gradients_keep_what_torchs_keep(capsys):
   scale, bias = jnp.ones(8), jnp.zeros(8)
   saved = _saved(lambda x, s, b: layers.normalize(x, s, b, 1e-5, jnp.float32), x, scale, bias, capsys=capsys)
   assert sorted(saved) == sorted(["f32[2,6,8]", "f32[2,6,1]", "f32[2,6,1]", "f32[8]", "f32[8]"])
+
+
+def test_layer_norm_gradient_does_not_keep_broadcast_statistics():
+  # From the size of a Swin stage-0 map XLA:CPU fuses the broadcast of each row's mean and
+  # 1/std into the reductions that make them, and the backward pass, sharing the broadcast,
+  # kept two full maps alive for them: 4.0 maps of temporaries here, 2.0 with the statistics
+  # tied to the cotangent (the paper Swin-T step 3.65 -> 2.84 GB).
+  x = jnp.zeros((8, 28, 28, 96))
+  norm = layers.LayerNorm(use_bias=True)
+  params = norm.init(jax.random.key(0), x)["params"]
+  grad = jax.jit(jax.grad(lambda p, x: jnp.sum(jnp.sin(norm.apply({"params": p}, x))), (0, 1)))
+  assert grad.lower(params, x).compile().memory_analysis().temp_size_in_bytes < 3 * x.nbytes

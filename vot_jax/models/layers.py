@@ -102,6 +102,10 @@ def _normalize_bwd(epsilon: float, dtype: Dtype, saved: tuple[jax.Array, ...], g
   del epsilon, dtype
   x, mean, rstd, scale, bias = saved
   axes = tuple(range(x.ndim - 1))
+  # Each saved input tied to a slice of g of its own shape: XLA would otherwise share the
+  # forward's broadcasts of the statistics and the scale, full maps, with this pass.
+  mean, rstd = tied(mean, g[..., :1]), tied(rstd, g[..., :1])
+  scale = tied(scale, g[(0,) * (g.ndim - 1)])
   xhat = (tied(x, g).astype(jnp.float32) - mean) * rstd
   g32 = g.astype(jnp.float32)
   g_xhat = g32 * scale.astype(jnp.float32)
