@@ -239,3 +239,40 @@ def test_layer_norm_gradient_does_not_keep_broadcast_statistics():
   params = norm.init(jax.random.key(0), x)["params"]
   grad = jax.jit(jax.grad(lambda p, x: jnp.sum(jnp.sin(norm.apply({"params": p}, x))), (0, 1)))
   assert grad.lower(params, x).compile().memory_analysis().temp_size_in_bytes < 3 * x.nbytes
+
+
+class _Dropped(nn.Module):
+  dropout: type[nn.Module]
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    return self.dropout(0.3, deterministic=False)(jnp.sin(x))
+
+
+def test_dropout_is_flax_dropout():
+  # The same masks from the same "dropout" stream, so runs keep their random draws.
+  x = jax.random.normal(jax.random.key(0), (4, 6, 8))
+  rngs = {"dropout": jax.random.key(1)}
+  ours, theirs = _Dropped(layers.Dropout), _Dropped(nn.Dropout)
+  got = jax.jit(lambda x: ours.apply({}, x, rngs=rngs))(x)
+  np.testing.assert_array_equal(got, jax.jit(lambda x: theirs.apply({}, x, rngs=rngs))(x))
+  assert 0.2 < float(jnp.mean(got == 0)) < 0.4
+  grad = jax.grad(lambda x, m: jnp.sum(m.apply({}, x, rngs=rngs) ** 2))
+  np.testing.assert_allclose(grad(x, ours), grad(x, theirs), rtol=1e-6)
+
+
+def test_dropout_gradient_keeps_the_mask_not_its_random_words():
+  # XLA:CPU recomputed nn.Dropout's mask in the backward pass from the random words (two
+  # 32-bit arrays of the map's size, 1.7 GB at the paper MaxViT step's peak); the mask is 1
+  # byte an element: 9.0 -> 7.0 hidden maps of temporaries here.
+  x = jnp.ones((2, 16, 16, 96))
+  kernel = jnp.ones((96, 384)) * 0.01
+
+  def loss(x, kernel, dropout):
+    h = layers.gelu(x @ kernel)
+    h = _Dropped(dropout).apply({}, h, rngs={"dropout": jax.random.key(0)})
+    return jnp.sum(jnp.sin(h @ kernel.T))
+
+  grad = jax.jit(jax.grad(loss, (0, 1)), static_argnums=2)
+  temp = grad.lower(x, kernel, layers.Dropout).compile().memory_analysis().temp_size_in_bytes
+  assert temp < 8 * 4 * x.nbytes

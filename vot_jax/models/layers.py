@@ -227,6 +227,30 @@ def grid_merge(x: jax.Array) -> jax.Array:
   return x.transpose(0, 3, 1, 4, 2, 5).reshape(b, gh * nh, gw * nw, c)
 
 
+def dropout_mask(rng: jax.Array, rate: float, shape: tuple[int, ...]) -> jax.Array:
+  """Boolean keep-mask with P(keep) = 1 - rate, in a buffer of its own.
+
+  Left to itself XLA:CPU recomputes the mask in the backward pass from the random words it
+  was drawn from, and keeps those (4 bytes an element, 1.7 GB at the paper MaxViT step's
+  peak) instead of the mask (1 byte).
+  """
+  return _in_own_buffer(jax.random.bernoulli(rng, 1.0 - rate, shape))
+
+
+class Dropout(nn.Module):
+  """nn.Dropout: the same masks from the same "dropout" stream, kept as `dropout_mask`s."""
+
+  rate: float
+  deterministic: bool
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    if self.deterministic or self.rate == 0.0:
+      return x
+    keep = dropout_mask(self.make_rng("dropout"), self.rate, x.shape)
+    return jnp.where(keep, x / (1.0 - self.rate), jnp.zeros_like(x))
+
+
 def attention(
   q: jax.Array,
   k: jax.Array,
@@ -257,7 +281,7 @@ def attention(
     logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
   probs = softmax(logits)
   if not deterministic and dropout_rate > 0.0:
-    keep = jax.random.bernoulli(dropout_rng, 1.0 - dropout_rate, probs.shape)
+    keep = dropout_mask(dropout_rng, dropout_rate, probs.shape)
     probs = jnp.where(keep, probs / (1.0 - dropout_rate), 0.0)
   return jnp.einsum("bnts,bsnh->btnh", probs.astype(v.dtype), v)
 
@@ -278,9 +302,9 @@ class FeedForward(nn.Module):
     x = LayerNorm(use_bias=self.norm_bias, name="norm", **kw)(x)
     x = Dense(dim * self.mult, name="fc1", **kw)(x)
     x = gelu(x)
-    x = nn.Dropout(self.dropout, deterministic=not train)(x)
+    x = Dropout(self.dropout, deterministic=not train)(x)
     x = Dense(dim, name="fc2", **kw)(x)
-    return nn.Dropout(self.dropout, deterministic=not train)(x)
+    return Dropout(self.dropout, deterministic=not train)(x)
 
 
 def posemb_sincos_1d(length: int, dim: int, temperature: float = 10000.0) -> jax.Array:
@@ -298,16 +322,18 @@ def posemb_sincos_1d(length: int, dim: int, temperature: float = 10000.0) -> jax
 
 
 def _in_own_buffer(x: jax.Array) -> jax.Array:
-  """`x`, computed once into a buffer of its own before anything reads it.
+  """`x` (floats or booleans), computed once into a buffer of its own before anything reads it.
 
   XLA:CPU drops optimization_barrier before fusion, but it does not fuse across a conditional
-  whose predicate (here: is one element finite) is known only at run time. Both branches
-  give `x`; they differ in form (`v * 1`), because XLA removes a conditional whose branches
-  are the same computation. Only on CPU: elsewhere a conditional costs a device-to-host sync,
-  and fusion there is not the problem.
+  whose predicate (here: is one element finite, or true) is known only at run time. Both
+  branches give `x`; they differ in form (`v * 1`, `~~v`), because XLA removes a conditional
+  whose branches are the same computation. Only on CPU: elsewhere a conditional costs a
+  device-to-host sync, and fusion there is not the problem.
   """
 
   def fenced(x: jax.Array) -> jax.Array:
+    if x.dtype == jnp.bool_:
+      return jax.lax.cond(x.ravel()[0], lambda v: v, lambda v: ~(~v), x)
     return jax.lax.cond(jnp.isfinite(x.ravel()[0]), lambda v: v, lambda v: v * 1, x)
 
   return jax.lax.platform_dependent(x, cpu=fenced, default=lambda v: v)

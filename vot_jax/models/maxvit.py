@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from vot_jax.models.layers import (
   Dense,
+  Dropout,
   Dtype,
   FeedForward,
   LayerNorm,
@@ -364,7 +365,7 @@ class WindowAttention(nn.Module):
     )
     out = out.reshape(b, nh, nw, wh, ww, dim)
     out = Dense(dim, use_bias=False, name="out", **kw)(out)
-    return nn.Dropout(self.dropout, deterministic=not train)(out)
+    return Dropout(self.dropout, deterministic=not train)(out)
 
 
 _SPLIT = {"block": block_partition, "grid": grid_partition}

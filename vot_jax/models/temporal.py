@@ -10,7 +10,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from vot_jax.models.layers import Dense, Dtype, FeedForward, LayerNorm, attention
+from vot_jax.models.layers import Dense, Dropout, Dtype, FeedForward, LayerNorm, attention
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +68,7 @@ class MultiQueryAttention(nn.Module):
       dropout_rng=self.make_rng("dropout") if train and self.dropout else None,
     )
     out = Dense(dim, use_bias=False, name="out", **kw)(out.reshape(b, length, inner))
-    return nn.Dropout(self.dropout, deterministic=not train)(out)
+    return Dropout(self.dropout, deterministic=not train)(out)
 
 
 class TemporalTransformer(nn.Module):
