@@ -225,7 +225,9 @@ def test_gelu_layer_norm_and_softmax_gradients_keep_what_torchs_keep(capsys):
   assert _saved(layers.gelu, x, capsys=capsys) == ["f32[2,6,8]"]
   assert _saved(layers.softmax, x, capsys=capsys) == ["f32[2,6,8]"]
   scale, bias = jnp.ones(8), jnp.zeros(8)
-  saved = _saved(lambda x, s, b: layers.normalize(x, s, b, 1e-5, jnp.float32), x, scale, bias, capsys=capsys)
+  saved = _saved(
+    lambda x, s, b: layers.normalize(x, s, b, 1e-5, jnp.float32), x, scale, bias, capsys=capsys
+  )
   assert sorted(saved) == sorted(["f32[2,6,8]", "f32[2,6,1]", "f32[2,6,1]", "f32[8]", "f32[8]"])
 
 

@@ -83,9 +83,9 @@ def normalize(
 ) -> jax.Array:
   """LayerNorm of the last axis, (x - mean) / sqrt(var + epsilon) * scale + bias, as `dtype`.
 
-  Statistics in float32 whatever x's dtype. The gradient keeps x and
-  the two per-row statistics, as torch's does: by autodiff XLA keeps x - mean, x * x and the
-  scaled map besides, three maps per norm (bench/RESULTS.md, "Keeping what torch keeps").
+  Statistics in float32 whatever x's dtype. The gradient keeps x and the two per-row
+  statistics, as torch's does: by autodiff XLA keeps x - mean, x * x and the scaled map
+  besides, three maps per norm (bench/RESULTS.md, "Keeping what torch keeps").
   """
   return _normalize_fwd(x, scale, bias, epsilon, dtype)[0]
 
@@ -227,18 +227,19 @@ def grid_merge(x: jax.Array) -> jax.Array:
   return x.transpose(0, 3, 1, 4, 2, 5).reshape(b, gh * nh, gw * nw, c)
 
 
-def dropout_mask(rng: jax.Array, rate: float, shape: tuple[int, ...]) -> jax.Array:
-  """Boolean keep-mask with P(keep) = 1 - rate, in a buffer of its own.
+def dropout(x: jax.Array, rate: float, rng: jax.Array) -> jax.Array:
+  """Inverted dropout: each element zeroed with probability `rate`, the rest scaled up.
 
-  Left to itself XLA:CPU recomputes the mask in the backward pass from the random words it
-  was drawn from, and keeps those (4 bytes an element, 1.7 GB at the paper MaxViT step's
-  peak) instead of the mask (1 byte).
+  The keep-mask goes into a buffer of its own: left to itself XLA:CPU recomputes it in the
+  backward pass from the random words it was drawn from, and keeps those (4 bytes an
+  element, 1.7 GB at the paper MaxViT step's peak) instead of the mask (1 byte).
   """
-  return _in_own_buffer(jax.random.bernoulli(rng, 1.0 - rate, shape))
+  keep = _in_own_buffer(jax.random.bernoulli(rng, 1.0 - rate, x.shape))
+  return jnp.where(keep, x / (1.0 - rate), jnp.zeros_like(x))
 
 
 class Dropout(nn.Module):
-  """nn.Dropout: the same masks from the same "dropout" stream, kept as `dropout_mask`s."""
+  """nn.Dropout: the same masks from the same "dropout" stream, through `dropout`."""
 
   rate: float
   deterministic: bool
@@ -247,8 +248,7 @@ class Dropout(nn.Module):
   def __call__(self, x: jax.Array) -> jax.Array:
     if self.deterministic or self.rate == 0.0:
       return x
-    keep = dropout_mask(self.make_rng("dropout"), self.rate, x.shape)
-    return jnp.where(keep, x / (1.0 - self.rate), jnp.zeros_like(x))
+    return dropout(x, self.rate, self.make_rng("dropout"))
 
 
 def attention(
@@ -281,8 +281,7 @@ def attention(
     logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
   probs = softmax(logits)
   if not deterministic and dropout_rate > 0.0:
-    keep = dropout_mask(dropout_rng, dropout_rate, probs.shape)
-    probs = jnp.where(keep, probs / (1.0 - dropout_rate), 0.0)
+    probs = dropout(probs, dropout_rate, dropout_rng)
   return jnp.einsum("bnts,bsnh->btnh", probs.astype(v.dtype), v)
 
 
