@@ -268,13 +268,18 @@ def attention(
   in float32), written out: the reference drops attention weights in training, which that
   function cannot do, and its gradient keeps the softmax's exponentials beside the
   probabilities, here only the probabilities.
+
+  q is scaled before its product, as the reference's MaxViT and transformer do; the products
+  run head-major, (B, N, T, H): on the (B, T, N, H) inputs XLA:CPU computed A V into a
+  (B, N, H, T) layout, 2.4 times as slow as Q K^T (bench/RESULTS.md, "Window attention
+  head-major").
   """
   n, kv_heads = q.shape[-2], k.shape[-2]
   if kv_heads != n:
     k = jnp.repeat(k, n // kv_heads, axis=-2)
     v = jnp.repeat(v, n // kv_heads, axis=-2)
-  logits = jnp.einsum("btnh,bsnh->bnts", q, k, preferred_element_type=jnp.float32)
-  logits = logits * (1.0 / np.sqrt(q.shape[-1]))
+  q, k, v = (x.transpose(0, 2, 1, 3) for x in (q * (1.0 / np.sqrt(q.shape[-1])), k, v))
+  logits = jnp.einsum("bnth,bnsh->bnts", q, k, preferred_element_type=jnp.float32)
   if bias is not None:
     logits = logits + bias.astype(jnp.float32)
   if mask is not None:
@@ -282,7 +287,7 @@ def attention(
   probs = softmax(logits)
   if not deterministic and dropout_rate > 0.0:
     probs = dropout(probs, dropout_rate, dropout_rng)
-  return jnp.einsum("bnts,bsnh->btnh", probs.astype(v.dtype), v)
+  return jnp.einsum("bnts,bnsh->bnth", probs.astype(v.dtype), v).transpose(0, 2, 1, 3)
 
 
 class FeedForward(nn.Module):
