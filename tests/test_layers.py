@@ -87,6 +87,18 @@ def test_attention_multi_query_matches_repeated_heads():
   np.testing.assert_allclose(shared, repeated, rtol=1e-6, atol=1e-6)
 
 
+def test_attention_in_bfloat16_multiplies_bfloat16_operands():
+  # The compute dtype reaches both products: a float32 scale would promote q (and so the
+  # Q K^T product) to float32, which a bfloat16 model on an accelerator pays for.
+  q = jnp.ones((1, 5, 2, 4), jnp.bfloat16)
+  jaxpr = jax.make_jaxpr(layers.attention)(q, q, q)
+  dots = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "dot_general"]
+  assert len(dots) == 2
+  for e in dots:
+    assert [v.aval.dtype for v in e.invars] == [jnp.bfloat16, jnp.bfloat16], e
+  assert layers.attention(q, q, q).dtype == jnp.bfloat16
+
+
 def test_posemb_sincos_1d():
   emb = np.asarray(layers.posemb_sincos_1d(5, 8))
   assert emb.shape == (5, 8)

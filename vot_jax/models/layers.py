@@ -278,7 +278,8 @@ def attention(
   if kv_heads != n:
     k = jnp.repeat(k, n // kv_heads, axis=-2)
     v = jnp.repeat(v, n // kv_heads, axis=-2)
-  q, k, v = (x.transpose(0, 2, 1, 3) for x in (q * (1.0 / np.sqrt(q.shape[-1])), k, v))
+  # A Python float keeps q's dtype; a NumPy scalar would promote bfloat16 q to float32.
+  q, k, v = (x.transpose(0, 2, 1, 3) for x in (q * q.shape[-1] ** -0.5, k, v))
   logits = jnp.einsum("bnth,bnsh->bnts", q, k, preferred_element_type=jnp.float32)
   if bias is not None:
     logits = logits + bias.astype(jnp.float32)
