@@ -23,6 +23,21 @@ from pathlib import Path
 
 import pytest
 
+# Every process of the suite, this one and its subprocesses, compiles with XLA:CPU's LLVM at
+# -O1 instead of its default: the suite is mostly compiles, and -O1 compiles them in about 0.7
+# of the time while the tiny steps run as fast (bench/RESULTS.md, "The test suite's
+# compiles"). One flag for all of them, so results compared across processes come from code
+# compiled alike.
+XLA_TEST_FLAGS = "--xla_backend_optimization_level=1"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {XLA_TEST_FLAGS}".strip()
+
+
+def xla_flags(devices: int | None = None) -> str:
+  """XLA_FLAGS for a test subprocess: the suite's flags, and `devices` forced CPU devices."""
+  forced = f" --xla_force_host_platform_device_count={devices}" if devices else ""
+  return XLA_TEST_FLAGS + forced
+
+
 # The frame size and stride of the mini records.
 MINI_SIZE = 32
 MINI_STRIDE = 8
@@ -69,10 +84,7 @@ class Mini:
             "--data-dir", str(self.data), "--workdir", str(workdir), *extra]
 
   def _env(self, xla_devices: int | None) -> dict[str, str]:
-    env = dict(self.env)
-    if xla_devices:
-      env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={xla_devices}"
-    return env
+    return dict(self.env, XLA_FLAGS=xla_flags(xla_devices))
 
   def train(self, workdir: Path, *extra: str,
             xla_devices: int | None = None) -> subprocess.CompletedProcess:
@@ -112,11 +124,10 @@ def compilation_cache(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def cpu_env(compilation_cache) -> dict[str, str]:
-  """Environment for subprocesses: CPU only, one device, the session's compilation cache."""
-  env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(compilation_cache),
-             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-  env.pop("XLA_FLAGS", None)
-  return env
+  """Environment for subprocesses: CPU only, one device, the suite's XLA flags, the
+  session's compilation cache."""
+  return dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(compilation_cache),
+              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", XLA_FLAGS=xla_flags())
 
 
 @pytest.fixture(scope="session")

@@ -10,7 +10,7 @@ import textwrap
 
 import jax
 import numpy as np
-from conftest import run_side_by_side
+from conftest import run_side_by_side, xla_flags
 
 from vot_jax import parallel
 
@@ -73,7 +73,7 @@ def test_two_processes_assemble_one_global_batch():
   commands = [([sys.executable, "-c", _SCRIPT],
                dict(os.environ, JAX_COORDINATOR_ADDRESS=f"localhost:{port}",
                     JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(pid),
-                    XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"))
+                    XLA_FLAGS=xla_flags(2), JAX_PLATFORMS="cpu"))
               for pid in range(2)]
   outs = run_side_by_side(commands, timeout=180)
   for p in outs:

@@ -21,7 +21,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import MINI_SIZE, MINI_STRIDE, run_side_by_side
+from conftest import MINI_SIZE, MINI_STRIDE, run_side_by_side, xla_flags
 
 from vot_jax import checkpoint, train, train_cli
 from vot_jax.config import TrainConfig
@@ -319,7 +319,7 @@ def test_one_step_on_eight_devices_equals_one_device_and_restores_onto_one(mini,
     capture_output=True,
     text=True,
     timeout=600,
-    env=dict(mini.env, XLA_FLAGS="--xla_force_host_platform_device_count=8"),
+    env=dict(mini.env, XLA_FLAGS=xla_flags(8)),
   )
   assert proc.returncode == 0, proc.stderr[-3000:]
   r = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -362,7 +362,7 @@ def test_resume_on_another_device_count_and_two_processes(mini, tmp_path):
       JAX_COORDINATOR_ADDRESS=f"localhost:{port}",
       JAX_NUM_PROCESSES="2",
       JAX_PROCESS_ID=str(pid),
-      XLA_FLAGS="--xla_force_host_platform_device_count=2",
+      XLA_FLAGS=xla_flags(2),
     )
     commands.append((mini.train_args(tmp_path / "multi", "--batch-size", "8"), penv))
   outs = run_side_by_side(commands)
