@@ -51,7 +51,7 @@ def test_token_learner_gradient_matches_grouped_convolutions():
     np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
 
 
-def test_token_learner_gradient_reads_the_hidden_map_in_place():
+def test_token_learner_gradient_reads_the_hidden_map_and_its_cotangent_in_place():
   # As an einsum, the scores' batched matrix-vector product over the tokens made XLA:CPU copy
   # the whole (positions, tokens, hidden) map to (tokens, hidden, positions) first: 0.37 s of
   # the paper Swin-T step (bench/RESULTS.md, "Swin-T on AVX-512").
@@ -62,3 +62,6 @@ def test_token_learner_gradient_reads_the_hidden_map_in_place():
   hlo = grad.lower(params, x).compile().as_text()
   assert "f32[4,49,8,128]" in hlo  # the hidden map, as computed
   assert "f32[8,128,196]" not in hlo  # ... and not transposed
+  # The first kernel's gradient transposes the positions (64 x 196), not the hidden map's
+  # cotangent (1024 x 196): that copy and its product cost 2-3% of the paper training step.
+  assert "f32[64,196]" in hlo and "f32[1024,196]" not in hlo

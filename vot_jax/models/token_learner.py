@@ -15,6 +15,35 @@ def _grouped_kernel_init(fan_in_axis: int) -> nn.initializers.Initializer:
   )
 
 
+@jax.custom_vjp
+def per_token_hidden(x: jax.Array, w1: jax.Array) -> jax.Array:
+  """(M, c) positions, (g, c, f) kernels -> (M, g, f): each token's first layer on every position.
+
+  One (M, c) x (c, g f) product each way. For the kernel's gradient, x^T (M c values) is copied
+  out first behind an optimization barrier; from the einsum XLA:CPU instead transposed the (M, g
+  f) cotangent, 16 times larger (Swin-T: 12288 x 1225), and its product took twice as long
+  (bench/RESULTS.md, "TokenLearner's kernel gradient").
+  """
+  return _per_token_hidden_fwd(x, w1)[0]
+
+
+def _per_token_hidden_fwd(x: jax.Array, w1: jax.Array) -> tuple[jax.Array, tuple]:
+  g, c, f = w1.shape
+  kernel = jnp.transpose(w1, (1, 0, 2)).reshape(c, g * f)
+  return (x @ kernel).reshape(-1, g, f), (x, kernel)
+
+
+def _per_token_hidden_bwd(res: tuple, d_hidden: jax.Array) -> tuple[jax.Array, jax.Array]:
+  x, kernel = res
+  m, g, f = d_hidden.shape
+  d_hidden = d_hidden.reshape(m, g * f)
+  d_kernel = jax.lax.optimization_barrier(x.T) @ d_hidden
+  return d_hidden @ kernel.T, jnp.transpose(d_kernel.reshape(-1, g, f), (1, 0, 2))
+
+
+per_token_hidden.defvjp(_per_token_hidden_fwd, _per_token_hidden_bwd)
+
+
 class TokenLearner(nn.Module):
   """(N, h, w, C) -> (N, num_tokens, C).
 
@@ -37,7 +66,8 @@ class TokenLearner(nn.Module):
     w2 = self.param("w2", _grouped_kernel_init(-2), (g, f, 1), self.param_dtype)
     b2 = self.param("b2", torch_bias_init(f), (g,), self.param_dtype)
     x = x.astype(self.dtype).reshape(n, h * w, c)
-    hidden = jnp.einsum("nxc,gcf->nxgf", x, w1.astype(self.dtype)) + b1.astype(self.dtype)
+    hidden = per_token_hidden(x.reshape(n * h * w, c), w1.astype(self.dtype))
+    hidden = hidden.reshape(n, h * w, g, f) + b1.astype(self.dtype)
     hidden = gradient_fence(hidden)
     hidden = gelu(hidden)
     # A product and a sum over the contiguous last axis: as an einsum (a batched matrix-vector
