@@ -21,8 +21,10 @@ def per_token_hidden(x: jax.Array, w1: jax.Array) -> jax.Array:
 
   One (M, c) x (c, g f) product each way. For the kernel's gradient, x^T (M c values) is copied
   out first behind an optimization barrier; from the einsum XLA:CPU instead transposed the (M, g
-  f) cotangent, 16 times larger (Swin-T: 12288 x 1225), and its product took twice as long
-  (bench/RESULTS.md, "TokenLearner's kernel gradient").
+  f) cotangent, 16 times larger (Swin-T: 12288 x 1225), and its product took twice as long.
+  The barrier, not `layers._in_own_buffer`: both keep the transpose out of the product, and
+  the barrier's product was the faster, 195 against 216 ms at Swin-T's shape (bench/RESULTS.md,
+  "TokenLearner's kernel gradient").
   """
   return _per_token_hidden_fwd(x, w1)[0]
 
