@@ -2,6 +2,7 @@
 
 import json
 import os
+import random
 import subprocess
 import sys
 import time
@@ -55,6 +56,27 @@ def test_lock_of_a_dead_process_is_taken_over(tmp_path):
   assert lock.acquire()
   assert json.loads(path.read_text())["pid"] == os.getpid()
   lock.release()
+
+
+def test_a_process_killed_while_taking_a_lock_never_blocks_the_next_owner(tmp_path):
+  # kill -9 at random moments of a loop of acquire and release: whatever it left, a live
+  # process takes the lock at once. Created empty and written afterwards, a lock was left
+  # nameless by some of these kills and then blocked for stale_after (a sweep's cell, 2 min).
+  path = tmp_path / "cell.lock"
+  loop = ("from vot_jax.fsutil import FileLock\n"
+          f"lock = FileLock({str(path)!r})\nprint(flush=True)\n"
+          "while True:\n  if lock.acquire():\n    lock.release()\n")
+  rng = random.Random(0)
+  for _ in range(60):
+    child = subprocess.Popen([sys.executable, "-c", loop], stdout=subprocess.PIPE)
+    child.stdout.readline()
+    time.sleep(rng.uniform(0.005, 0.03))
+    child.kill()
+    child.wait()
+    child.stdout.close()
+    lock = fsutil.FileLock(path)
+    assert lock.acquire(), path.read_text()
+    lock.release()
 
 
 def test_other_hosts_lock_is_stale_only_without_heartbeat(tmp_path):

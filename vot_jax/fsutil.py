@@ -2,9 +2,10 @@
 
 A result is written to a temporary file beside its target and renamed over
 it, so a reader sees the old file or the new one, never half of one. A lock
-is a file created with O_EXCL (atomic on local disks and on NFSv3+), holding
-who owns it; its owner touches it every few seconds, so a lock whose owner
-died (kill -9, a lost node) is recognised as stale and taken over.
+is a file holding who owns it, hard-linked into place from a file already
+written (atomic on local disks and on NFS), so it never exists without its
+owner; its owner touches it every few seconds, so a lock whose owner died
+(kill -9, a lost node) is recognised as stale and taken over.
 """
 
 from __future__ import annotations
@@ -83,7 +84,7 @@ class FileLock:
       return True
     try:
       owner = json.loads(text)
-    except json.JSONDecodeError:  # half-written by an owner that died between create and write
+    except json.JSONDecodeError:  # not written by acquire (corrupt, or an older version's)
       return age > self.stale_after
     if owner.get("host") == self._owner["host"]:
       return not _pid_alive(int(owner.get("pid", -1)))
@@ -91,20 +92,27 @@ class FileLock:
 
   def acquire(self) -> bool:
     self.path.parent.mkdir(parents=True, exist_ok=True)
-    for _ in range(2):  # once more after breaking a stale lock
-      try:
-        fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-      except FileExistsError:
-        if not self._break_if_stale():
-          return False
-        continue
-      with os.fdopen(fd, "w") as f:
-        json.dump(self._owner, f)
-      self._stop.clear()
-      self._thread = threading.Thread(target=self._beat, daemon=True)
-      self._thread.start()
-      return True
-    return False
+    # Created empty and then written, a lock whose creator is killed in between would
+    # name no owner and block its cell until it aged out (stale_after). Killed here, a
+    # process leaves at most its claim, which nothing reads.
+    owner = f"{self._owner['host']}.{self._owner['pid']}.{threading.get_ident()}"
+    claim = self.path.with_name(f".{self.path.name}.{owner}")
+    claim.write_text(json.dumps(self._owner))
+    try:
+      for _ in range(2):  # once more after breaking a stale lock
+        try:
+          os.link(claim, self.path)
+        except FileExistsError:
+          if not self._break_if_stale():
+            return False
+          continue
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+        self._thread.start()
+        return True
+      return False
+    finally:
+      claim.unlink()
 
   def _break_if_stale(self) -> bool:
     """Removes a stale lock. Breakers take turns on a short-lived second lock
