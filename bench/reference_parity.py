@@ -333,7 +333,8 @@ def main() -> int:
         f"jax {jax.__version__}; float32, 1 video x {args.frames} frames x 224 px")
   ours = "vot-jax (remat_blocks)" if args.remat else "vot-jax"
   rows = ["| variant | max rel. logit error | worst stage (rel. error) | reference s/video | "
-          f"{ours} s/video | {ours} / reference |", "|---|---|---|---|---|---|"]
+          f"{ours} s/video | {ours} / reference | run by run: median ratio, runs faster |",
+          "|---|---|---|---|---|---|---|"]
   for variant in args.variants:
     r = parity(vot, variant, args.frames, args.seed)
     worst = max(r["stages"], key=r["stages"].get)
@@ -349,13 +350,20 @@ def main() -> int:
     if not args.no_timing:
       t = time_both(vot, variant, args.frames, args.runs, args.warmup, args.seed, args.remat)
       ref_s, ours_s = statistics.median(t["reference"]), statistics.median(t["vot_jax"])
+      # Each run's ratio to the reference run just before it: the machine's speed drifts
+      # within a launch, and a pair shares the drift.
+      paired = [o / r for r, o in zip(t["reference"], t["vot_jax"], strict=True)]
+      faster = sum(x < 1 for x in paired)
       print(f"  forward+backward s/video, median of {args.runs}: reference {ref_s:.2f} "
             f"({', '.join(f'{x:.2f}' for x in t['reference'])}), {ours} {ours_s:.2f} "
             f"({', '.join(f'{x:.2f}' for x in t['vot_jax'])}; compile {t['compile_s']:.0f} s)"
-            f" -> {ours_s / ref_s:.2f}x the reference's time", flush=True)
-      cells += [f"{ref_s:.2f}", f"{ours_s:.2f}", f"{ours_s / ref_s:.2f}"]
+            f" -> {ours_s / ref_s:.2f}x the reference's time; run by run "
+            f"{statistics.median(paired):.2f}x (median), faster in {faster} of {len(paired)}",
+            flush=True)
+      cells += [f"{ref_s:.2f}", f"{ours_s:.2f}", f"{ours_s / ref_s:.2f}",
+                f"{statistics.median(paired):.2f}, {faster} of {len(paired)}"]
     else:
-      cells += ["", "", ""]
+      cells += ["", "", "", ""]
     rows.append("| " + " | ".join(cells) + " |")
   if not args.no_results:
     command = " ".join(["python bench/reference_parity.py REF_DIR", *sys.argv[2:]])
