@@ -36,9 +36,33 @@ def malloc_description() -> str:
   return f"GLIBC_TUNABLES={tunables}" if tunables else "glibc malloc defaults"
 
 
+def cpu_features(cpuinfo: str | None = None) -> str:
+  """The widest x86 vector extension and the CPU's family and model, or "" off Linux x86.
+  A virtual machine's model name ("AMD EPYC") hides its generation, and XLA's and torch's
+  CPU kernels differ by vector width, so two days' timings are comparable only where this
+  matches. `cpuinfo` is /proc/cpuinfo's text (read when not given)."""
+  if cpuinfo is None:
+    try:
+      with open("/proc/cpuinfo") as f:
+        cpuinfo = f.read()
+    except OSError:
+      return ""
+  fields: dict[str, str] = {}
+  for line in cpuinfo.splitlines():
+    if not line.strip():
+      break  # the first processor's block describes them all
+    key, _, value = line.partition(":")
+    fields.setdefault(key.strip(), value.strip())
+  flags = set(fields.get("flags", "").split())
+  if not flags:
+    return ""
+  isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+  return f"{isa}, family {fields.get('cpu family', '?')} model {fields.get('model', '?')}"
+
+
 def cpu_description() -> str:
-  """CPU model, core count, load average (the machine is shared: say how busy) and the
-  malloc settings."""
+  """CPU model and features, core count, load average (the machine is shared: say how
+  busy) and the malloc settings."""
   model = platform.processor() or "unknown CPU"
   try:
     out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
@@ -46,5 +70,8 @@ def cpu_description() -> str:
                  if line.startswith("Model name"))
   except (OSError, subprocess.CalledProcessError, StopIteration):
     pass
+  features = cpu_features()
+  if features:
+    model = f"{model} ({features})"
   load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
   return f"{model}, {os.cpu_count()} cores, load average {load}; {malloc_description()}"

@@ -1,6 +1,6 @@
 """Benchmarks keep working: bench/gpu.sh's --dry-run runs every stage on CPU where no GPU is
 lent, bench/learning_controls.py prints its comparison table, and every machine line names
-the allocator its timing ran with."""
+the allocator its timing ran with and the CPU's vector width."""
 
 from __future__ import annotations
 
@@ -32,6 +32,22 @@ def test_machine_line_names_a_preloaded_allocator(monkeypatch):
   monkeypatch.setattr(machine, "preloaded_allocator", lambda: None)
   monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1")
   assert machine.malloc_description() == "GLIBC_TUNABLES=glibc.malloc.hugetlb=1"
+
+
+def _cpuinfo(flags: str) -> str:
+  block = (f"processor\t: {{n}}\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n"
+           f"model name\t: AMD EPYC\nflags\t\t: {flags}\n")
+  return "\n".join(block.format(n=n) for n in range(2))
+
+
+def test_machine_line_tells_the_cpus_vector_width_apart():
+  # The same "AMD EPYC" model name came with and without AVX-512 on different days here
+  # (bench/RESULTS.md), and the timings moved with it.
+  assert machine.cpu_features(_cpuinfo("fpu sse2 avx avx2 fma avx512f avx512bw")) == (
+    "AVX-512, family 26 model 2")
+  assert machine.cpu_features(_cpuinfo("fpu sse2 avx avx2 fma")) == "AVX2, family 26 model 2"
+  assert machine.cpu_features(_cpuinfo("fpu sse2")) == "no AVX2, family 26 model 2"
+  assert machine.cpu_features("Processor\t: AArch64 Processor rev 0\n") == ""
 
 
 @pytest.mark.slow  # about 100 s on 2 busy cores: five stages, three compiles of the tiny step
