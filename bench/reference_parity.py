@@ -353,15 +353,15 @@ def main() -> int:
       # Each run's ratio to the reference run just before it: the machine's speed drifts
       # within a launch, and a pair shares the drift.
       paired = [o / r for r, o in zip(t["reference"], t["vot_jax"], strict=True)]
-      faster = sum(x < 1 for x in paired)
+      paired_ratio, faster = statistics.median(paired), sum(x < 1 for x in paired)
       print(f"  forward+backward s/video, median of {args.runs}: reference {ref_s:.2f} "
             f"({', '.join(f'{x:.2f}' for x in t['reference'])}), {ours} {ours_s:.2f} "
             f"({', '.join(f'{x:.2f}' for x in t['vot_jax'])}; compile {t['compile_s']:.0f} s)"
             f" -> {ours_s / ref_s:.2f}x the reference's time; run by run "
-            f"{statistics.median(paired):.2f}x (median), faster in {faster} of {len(paired)}",
+            f"{paired_ratio:.2f}x (median), faster in {faster} of {len(paired)}",
             flush=True)
       cells += [f"{ref_s:.2f}", f"{ours_s:.2f}", f"{ours_s / ref_s:.2f}",
-                f"{statistics.median(paired):.2f}, {faster} of {len(paired)}"]
+                f"{paired_ratio:.2f}, {faster} of {len(paired)}"]
     else:
       cells += ["", "", "", ""]
     rows.append("| " + " | ".join(cells) + " |")

@@ -35,9 +35,10 @@ def test_machine_line_names_a_preloaded_allocator(monkeypatch):
 
 
 def _cpuinfo(flags: str) -> str:
-  block = (f"processor\t: {{n}}\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n"
-           f"model name\t: AMD EPYC\nflags\t\t: {flags}\n")
-  return "\n".join(block.format(n=n) for n in range(2))
+  """/proc/cpuinfo of two processors, blank-line separated."""
+  return "\n".join(f"processor\t: {n}\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\n"
+                   f"model\t\t: 2\nmodel name\t: AMD EPYC\nflags\t\t: {flags}\n"
+                   for n in range(2))
 
 
 def test_machine_line_tells_the_cpus_vector_width_apart():
