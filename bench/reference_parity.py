@@ -430,10 +430,13 @@ def main() -> int:
             flush=True)
       for side, label in (("reference", "reference"), ("vot_jax", ours)):
         m = {k: statistics.median(v) for k, v in t[side].items()}
+        # A side that recycles its memory faults a handful of pages a run: no cost per fault
+        # then, its system time is something else.
+        per_fault = (f"{m['sys_s'] * 1e6 / m['faults']:.1f} us of system CPU each"
+                     if m["faults"] >= 1000 else "too few for a cost per fault")
         print(f"    {label} per run, medians: user CPU {m['user_s']:.2f} s, system CPU "
               f"{m['sys_s']:.2f} s, {m['faults'] / 1e6:.2f} M minor page faults "
-              f"({m['sys_s'] * 1e6 / max(m['faults'], 1):.1f} us of system CPU each)",
-              flush=True)
+              f"({per_fault})", flush=True)
       cells += [f"{ref_s:.2f}", f"{ours_s:.2f}", f"{ours_s / ref_s:.2f}",
                 f"{paired_ratio:.2f}, {faster} of {len(paired)}"]
     else:
