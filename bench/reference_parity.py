@@ -285,14 +285,14 @@ def time_in_children(args: argparse.Namespace, variant: str
   median of the reference child just before it."""
   times: dict[str, dict[str, list[float]]] = {}
   paired = []
+  # Generous: a paper-preset run is 5-40 s here, a compile under a minute.
+  limit = 600 + 120 * (args.runs + args.warmup)
   for _ in range(args.processes):
     medians = {}
     for side in SIDES:
       argv = [sys.executable, __file__, args.ref_dir, "--variants", variant, "--frames",
               str(args.frames), "--runs", str(args.runs), "--warmup", str(args.warmup),
               "--seed", str(args.seed), "--side", side, *(["--remat"] if args.remat else [])]
-      # Generous: a paper-preset run is 5-40 s here, a compile under a minute.
-      limit = 600 + 120 * (args.runs + args.warmup)
       try:
         proc = subprocess.run(argv, capture_output=True, text=True, check=False, timeout=limit)
       except subprocess.TimeoutExpired as e:
