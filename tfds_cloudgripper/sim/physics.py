@@ -51,6 +51,11 @@ GRIPPER_LOWER_SPEED = 180.0  # mm/s, vertical
 AIMED_PUSH_PROBABILITY: Mapping[int, float] = types.MappingProxyType(
     {0: 0.65, 1: 0.95, 2: 0.65, 4: 0.65})
 TARGET_AIM_PROBABILITY: Mapping[int, float] = types.MappingProxyType({2: 0.8, 4: 0.25})
+# With two background objects the real rates spread wider than per-push chance gives (p10
+# 0.06, p90 0.55): each recording draws its own target share, Beta-distributed about the
+# one above with this concentration, so some recordings push mostly the target and some
+# mostly the others. Counts not listed keep one share for every recording.
+TARGET_AIM_CONCENTRATION: Mapping[int, float] = types.MappingProxyType({2: 2.0})
 MAX_PENETRATION_MM = 0.8  # a deeper contact during a push means it jams: stop
 # The rolling ball's radius (was 17): the top camera then records an unoccluded ball at
 # about the authors' Ball threshold, 7000 px at 1280x720, which their formula takes as
@@ -283,8 +288,17 @@ class _Push:
   speed: float
 
 
-def _plan_push(world: _World, rng: np.random.Generator) -> _Push | None:
-  """A push through an object (mostly the target), else anywhere the gripper can reach."""
+def _target_share(others: int, rng: np.random.Generator) -> float:
+  """The share of aimed pushes that go to the target in one recording."""
+  share = TARGET_AIM_PROBABILITY.get(others, 1.0)
+  if others not in TARGET_AIM_CONCENTRATION:
+    return share
+  kappa = TARGET_AIM_CONCENTRATION[others]
+  return float(rng.beta(share * kappa, (1.0 - share) * kappa))
+
+
+def _plan_push(world: _World, rng: np.random.Generator, target_share: float) -> _Push | None:
+  """A push through an object (the target with `target_share`), else anywhere it can reach."""
   centre = np.full(2, WORKSPACE_MM / 2)
   others = len(world.bodies) - 1
   aimed_probability = AIMED_PUSH_PROBABILITY.get(others, AIMED_PUSH_PROBABILITY[0])
@@ -292,7 +306,7 @@ def _plan_push(world: _World, rng: np.random.Generator) -> _Push | None:
     aimed = rng.random() < aimed_probability
     if aimed:
       k = 0
-      if others and rng.random() >= TARGET_AIM_PROBABILITY.get(others, 1.0):
+      if others and rng.random() >= target_share:
         k = 1 + int(rng.integers(others))  # a background object
       aim = np.array(world.bodies[k].position)
       aim_r = world.specs[k].radius
@@ -355,8 +369,9 @@ def _room(start: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> f
 def _drive_gripper(world: _World, rng: np.random.Generator, dt: float) -> Iterator[None]:
   """Sets the gripper's state before each physics step, forever: travel, lower, push, lift."""
   g = world.gripper
+  target_share = _target_share(len(world.bodies) - 1, rng)
   while True:
-    push = _plan_push(world, rng)
+    push = _plan_push(world, rng, target_share)
     if push is None:
       for _ in range(SUBSTEPS):
         yield
