@@ -154,6 +154,19 @@ def test_pushes_hit_the_target_and_everything_stays_on_the_plate():
       assert np.all(t.xy >= 0) and np.all(t.xy <= physics.WORKSPACE_MM)
 
 
+def test_with_two_background_objects_each_recording_draws_its_target_share():
+  # The real Triple rates spread wider than per-push chance gives: some recordings push
+  # mostly the target, some mostly the others (docs/simulator.md).
+  rng = np.random.default_rng(0)
+  shares = np.array([physics._target_share(2, rng) for _ in range(4000)])
+  assert abs(shares.mean() - physics.TARGET_AIM_PROBABILITY[2]) < 0.02
+  assert 0.05 < np.mean(shares < 0.5) < 0.3 and np.mean(shares > 0.95) > 0.2
+  for others in (0, 1, 4):  # no draw: these subsets' recordings stay as they were
+    state = rng.bit_generator.state
+    assert physics._target_share(others, rng) == physics.TARGET_AIM_PROBABILITY.get(others, 1.0)
+    assert rng.bit_generator.state == state
+
+
 def test_bottom_view_shows_the_gripper_only_on_the_plate():
   rec = simulate.simulate_recording(SUBSETS["ball_single"], 3, 0, TOP, BOTTOM)
   down = rec.trajectory.gripper_down
