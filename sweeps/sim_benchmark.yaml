@@ -1,17 +1,15 @@
 # A medium simulated benchmark (issue 10): Tables I and II and Fig. 5 for VOT-MaxViT and
 # VOT-MaxViT-2 (finding iv compares them), the tiny models on 32 px frames (tiny32), 480
 # training and 64 test recordings per subset, 1920 steps of 2 videos per model (8 epochs).
-# Measured on a 2-core AMD EPYC in its slow hours: the 52 training cells 2 h 1 min, after a
-# simulation of 13 min (alone) to 24 min. The batch-8 spec it replaced costs 1/1.15 of it per
-# video side by side and took 1 h 30 min in all in a fast hour: 2 hours holds in the fast
-# hours only (bench/RESULTS.md). A second sweep process on the same 2 cores does not help:
-# one tiny step already keeps them busy.
+# Measured on a 2-core AMD EPYC: 56 min in all, the simulation 21 min and the 146 cells 34 min
+# (bench/RESULTS.md, "Simulated benchmark").
 #   python -m vot_jax.sweep sweeps/sim_benchmark.yaml
 # The recipe is bench/learning.py's and bench/learning_controls.py's (bench/RESULTS.md,
 # "Learning controls"): 32 px frames learn as fast per step as 64 px at a third of the
 # cost, VOT learns from its random head (a mean start stalls it), and at a fixed number of
-# videos batch 2 beats batch 8 (4 times the updates for 1.15 times the time). Its run here:
-# every self cell below its train-mean constant, median 0.87 (docs/sim_benchmark/report.md).
+# videos batch 2 beats batch 8 (4 times the updates for 1.15 times the time). Its run on the
+# calibrated simulator: every self cell below its train-mean constant, the ball subsets barely,
+# median 0.92 (docs/sim_benchmark/report.md).
 name: sim_benchmark
 data:
   builder: cloudgripper_push
