@@ -27,6 +27,7 @@ take about four times the start-up time and three times the memory.
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import json
 import os
@@ -583,11 +584,9 @@ def _finish(group: list[tuple[Video, str, dict[str, Any]]], result: Any,
 
 
 def _write_skipped(out_dir: Path, skipped: list[dict[str, str]], predicted: int) -> None:
-  kinds: dict[str, int] = {}
-  for s in skipped:
-    kinds[s["kind"]] = kinds.get(s["kind"], 0) + 1
+  kinds = collections.Counter(s["kind"] for s in skipped)
   fsutil.atomic_write_json(out_dir / SKIPPED_FILE, {
-      "predicted": predicted, "skipped_count": len(skipped), "skipped_by_kind": kinds,
+      "predicted": predicted, "skipped_count": len(skipped), "skipped_by_kind": dict(kinds),
       "skipped": skipped})
 
 
